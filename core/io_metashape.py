@@ -191,3 +191,55 @@ def read_metashape_xml(path: str | os.PathLike[str]) -> Block:
                          "(Export Cameras as a COLMAP/Bundler model) and import that")
     notes = [f"{unaligned} camera(s) without <transform> (not aligned) skipped"] if unaligned else []
     return Block(cameras, images, np.zeros(3), crs or None, source=path, notes=notes)
+
+
+def metashape_calibration(camera: Camera) -> dict[str, float]:
+    """Metashape frame calibration of a COLMAP camera (the inverse of :func:`camera_from_metashape`)."""
+    m, p, w, h = camera.model, [float(v) for v in camera.params], camera.width, camera.height
+    k = dict.fromkeys(("k1", "k2", "k3", "k4", "p1", "p2", "b2"), 0.0)
+    if m in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        fx = fy = p[0]
+        cx, cy = p[1], p[2]
+        if m != "SIMPLE_PINHOLE":
+            k["k1"] = p[3]
+        if m == "RADIAL":
+            k["k2"] = p[4]
+    elif m in ("PINHOLE", "OPENCV", "FULL_OPENCV"):
+        fx, fy, cx, cy = p[:4]
+        if m != "PINHOLE":
+            k["k1"], k["k2"], k["p2"], k["p1"] = p[4:8]   # OpenCV (p1, p2) = Metashape (P2, P1)
+        if m == "FULL_OPENCV":
+            if any(p[9:12]):
+                raise BathywarpError("FULL_OPENCV with rational terms k4-k6 has no Metashape equivalent")
+            k["k3"] = p[8]
+    else:
+        raise BathywarpError(f"camera model {m} has no Metashape frame equivalent")
+    return {"f": fy, "b1": fx - fy, "cx": cx - w / 2.0, "cy": cy - h / 2.0, **k}
+
+
+def write_metashape_xml(block: Block, path: str | os.PathLike[str]) -> None:
+    """Write the block as a Metashape camera XML (local frame, identity chunk transform), atomically."""
+    from .atomic import atomic_path
+
+    doc = ET.Element("document", version="1.5.0")
+    chunk = ET.SubElement(doc, "chunk", label="Bathywarp", enabled="true")
+    sensors = ET.SubElement(chunk, "sensors", next_id=str(len(block.cameras)))
+    ids = {cid: i for i, cid in enumerate(sorted(block.cameras))}
+    for cid, sid in ids.items():
+        cam = block.cameras[cid]
+        sensor = ET.SubElement(sensors, "sensor", id=str(sid), label=f"camera {cid}", type="frame")
+        ET.SubElement(sensor, "resolution", width=str(cam.width), height=str(cam.height))
+        calib = ET.SubElement(sensor, "calibration", type="frame", **{"class": "adjusted"})
+        ET.SubElement(calib, "resolution", width=str(cam.width), height=str(cam.height))
+        for key, val in metashape_calibration(cam).items():
+            if key in ("f", "cx", "cy") or val != 0.0:
+                ET.SubElement(calib, key).text = repr(float(val))
+    cams = ET.SubElement(chunk, "cameras", next_id=str(len(block.images)))
+    for i, im in enumerate(block.images):
+        cam = ET.SubElement(cams, "camera", id=str(i), sensor_id=str(ids[im.camera_id]),
+                            label=os.path.splitext(im.name)[0])
+        ET.SubElement(cam, "transform").text = " ".join(repr(float(v)) for v in im.pose.matrix.ravel())
+    ET.SubElement(chunk, "reference").text = block.crs or 'LOCAL_CS["Local Coordinates (m)",LOCAL_DATUM["Local Datum",0],UNIT["metre",1]]'
+    ET.indent(doc)
+    with atomic_path(path, suffix=".xml") as tmp:
+        ET.ElementTree(doc).write(tmp, encoding="UTF-8", xml_declaration=True)

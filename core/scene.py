@@ -1,0 +1,254 @@
+"""The simulated survey (bpy-free): terrain of analytic shape, a lawnmower flight, check points.
+
+This is the *description* of a ground-truth block; ``sim/cycles.py`` renders it
+with Cycles through real refraction. Everything is seeded: the same settings give
+the same block.
+
+Terrain: a beach sloping from land above the water to several metres deep,
+smoothstep-shaped across x (shore parallel to y), with Gaussian mounds and
+hollows and a gentle ripple, all in the block's local frame (water at ``water_level``).
+Flight: strips along y (the photos' short side along track, as in 000 Fig. 4),
+alternating direction, nadir cameras with small random attitude noise.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .block import Block, BlockImage
+from .camera import Camera, Pose, in_image, project
+from .errors import SettingsError
+from .raster import Raster
+from .refraction import check_ior
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """Lawnmower flight: heights are above the water; lens and sensor in mm."""
+
+    height: float = 60.0
+    overlap: float = 0.8
+    sidelap: float = 0.6
+    strips: int = 3
+    photos_per_strip: int = 6
+    focal_mm: float = 8.8
+    sensor_mm: float = 13.2
+    width: int = 1000
+    height_px: int = 750
+    water_level: float = 0.0
+    attitude_sigma_deg: float = 1.0
+    seed: int = 1
+    distortion: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # k1, k2, p1, p2 (OpenCV)
+
+    def __post_init__(self) -> None:
+        for name in ("overlap", "sidelap"):
+            v = getattr(self, name)
+            if v > 1.0:
+                object.__setattr__(self, name, v / 100.0)
+        if not (0.0 < self.overlap < 1.0 and 0.0 <= self.sidelap < 1.0):
+            raise SettingsError(f"overlap {self.overlap} and sidelap {self.sidelap} must be fractions below 1")
+        if self.height <= 0 or self.focal_mm <= 0 or self.sensor_mm <= 0:
+            raise SettingsError("flying height, focal length and sensor width must be positive")
+        if self.strips < 1 or self.photos_per_strip < 2:
+            raise SettingsError("need at least one strip of two photos")
+        if self.width < 16 or self.height_px < 16:
+            raise SettingsError(f"image format {self.width}x{self.height_px} is too small")
+
+    @property
+    def focal_px(self) -> float:
+        return self.focal_mm / self.sensor_mm * self.width
+
+    @property
+    def gsd(self) -> float:
+        """Ground sample distance at the water surface (m/px)."""
+        return self.height / self.focal_px
+
+    def camera(self) -> Camera:
+        f = self.focal_px
+        k1, k2, p1, p2 = self.distortion
+        params = [f, f, self.width / 2.0, self.height_px / 2.0]
+        if any(self.distortion):
+            return Camera("OPENCV", self.width, self.height_px, np.array(params + [k1, k2, p1, p2]))
+        return Camera("PINHOLE", self.width, self.height_px, np.array(params))
+
+    def base(self) -> float:
+        """Distance between exposures along a strip (m)."""
+        return (1.0 - self.overlap) * self.height_px * self.gsd
+
+    def spacing(self) -> float:
+        """Distance between strips (m)."""
+        return (1.0 - self.sidelap) * self.width * self.gsd
+
+
+def _rotation(heading_deg: float, roll: float, pitch: float, yaw: float) -> NDArray[np.float64]:
+    """World-from-camera rotation of a nadir camera flying along ``heading`` (deg from +y towards +x)."""
+    h = np.radians(heading_deg)
+    d = np.array([np.sin(h), np.cos(h), 0.0])          # flight direction
+    y_cam = -d                                           # image up = forward
+    z_cam = np.array([0.0, 0.0, -1.0])
+    x_cam = np.cross(y_cam, z_cam)
+    r = np.column_stack([x_cam, y_cam, z_cam])
+    # Small attitude noise as rotations about the camera axes.
+    rx, ry, rz = (np.radians(a) for a in (roll, pitch, yaw))
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    noise = (np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]]) @ np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+             @ np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]))
+    return r @ noise
+
+
+def flight_block(plan: FlightPlan) -> Block:
+    """The block's cameras and poses, centred on (0, 0); names IMG_0001.png, ... in flight order."""
+    rng = np.random.default_rng(plan.seed)
+    base, spacing = plan.base(), plan.spacing()
+    z = plan.water_level + plan.height
+    images = []
+    k = 0
+    for s in range(plan.strips):
+        x = (s - (plan.strips - 1) / 2.0) * spacing
+        order = range(plan.photos_per_strip) if s % 2 == 0 else range(plan.photos_per_strip - 1, -1, -1)
+        heading = 0.0 if s % 2 == 0 else 180.0
+        for p in order:
+            k += 1
+            y = (p - (plan.photos_per_strip - 1) / 2.0) * base
+            noise = rng.normal(0.0, plan.attitude_sigma_deg, 3) if plan.attitude_sigma_deg > 0 else np.zeros(3)
+            jitter = rng.normal(0.0, 0.02 * base, 3) if plan.attitude_sigma_deg > 0 else np.zeros(3)
+            pose = Pose(_rotation(heading, *noise), np.array([x, y, z]) + jitter * np.array([1, 1, 0.5]))
+            images.append(BlockImage(f"IMG_{k:04d}.png", 1, pose))
+    return Block({1: plan.camera()}, images, source="simulated")
+
+
+@dataclass(frozen=True)
+class Terrain:
+    """Analytic beach: z(x, y) in the block frame. Shore line near x = ``shore_x``."""
+
+    water_level: float
+    land_height: float          # highest land above the water (m)
+    max_depth: float            # deepest seabed below the water (m)
+    x_land: float               # x where the slope starts (land side)
+    x_deep: float               # x where it reaches max_depth
+    bumps: tuple[tuple[float, float, float, float], ...] = field(default_factory=tuple)  # (x, y, amp, sigma)
+    ripple: tuple[float, float, float] = (0.1, 12.0, 0.3)   # amplitude m, wavelength m, direction rad
+
+    def height(self, x: ArrayLike, y: ArrayLike) -> NDArray[np.float64]:
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        s = np.clip((x - self.x_land) / (self.x_deep - self.x_land), 0.0, 1.0)
+        smooth = s * s * (3.0 - 2.0 * s)
+        z = self.water_level + self.land_height - (self.land_height + self.max_depth) * smooth
+        for bx, by, amp, sig in self.bumps:
+            z = z + amp * np.exp(-((x - bx) ** 2 + (y - by) ** 2) / (2.0 * sig * sig))
+        a, wl, th = self.ripple
+        if a:
+            z = z + a * np.sin(2.0 * np.pi * (x * np.cos(th) + y * np.sin(th)) / wl)
+        return z
+
+    def raster(self, extent: tuple[float, float, float, float], cell: float) -> Raster:
+        """The terrain sampled at cell centres over (xmin, xmax, ymin, ymax), snapped to ``cell``."""
+        xmin, xmax, ymin, ymax = extent
+        xmin, ymax = np.floor(xmin / cell) * cell, np.ceil(ymax / cell) * cell
+        cols = int(np.ceil((xmax - xmin) / cell))
+        rows = int(np.ceil((ymax - ymin) / cell))
+        r = Raster.empty(xmin, ymax, cols, rows, cell)
+        gx, gy = np.meshgrid(r.x_centres(), r.y_centres())
+        return r.with_data(self.height(gx, gy))
+
+
+def footprint_extent(block: Block, z: float, margin: float = 0.1) -> tuple[float, float, float, float]:
+    """Bounding box of all photos' straight footprints on the plane Z = z, widened by ``margin``."""
+    from .camera import backproject
+
+    pts = []
+    for im in block.images:
+        cam = block.camera_of(im)
+        w, h = cam.width, cam.height
+        border = np.array([[0, 0], [w, 0], [w, h], [0, h], [w / 2, 0], [w, h / 2], [w / 2, h], [0, h / 2]], float)
+        d = backproject(cam, im.pose, border)
+        t = (z - im.pose.centre[2]) / d[:, 2]
+        pts.append(im.pose.centre + t[:, None] * d)
+    p = np.concatenate(pts)
+    xmin, ymin = p[:, :2].min(axis=0)
+    xmax, ymax = p[:, :2].max(axis=0)
+    mx, my = margin * (xmax - xmin), margin * (ymax - ymin)
+    return float(xmin - mx), float(xmax + mx), float(ymin - my), float(ymax + my)
+
+
+def make_terrain(plan: FlightPlan, block: Block, land_height: float = 3.0, max_depth: float = 6.0) -> Terrain:
+    """A beach across the surveyed area: land on the -x side, deepening towards +x, with bumps."""
+    if max_depth <= 0 or land_height <= 0:
+        raise SettingsError("land height and maximum depth must be positive")
+    rng = np.random.default_rng(plan.seed + 1000)
+    xmin, xmax, ymin, ymax = footprint_extent(block, plan.water_level - max_depth / 2, margin=0.0)
+    wx, wy = xmax - xmin, ymax - ymin
+    x_land, x_deep = xmin + 0.15 * wx, xmax - 0.1 * wx
+    bumps = []
+    for _ in range(12):
+        bx, by = rng.uniform(xmin, xmax), rng.uniform(ymin, ymax)
+        sig = rng.uniform(0.03, 0.08) * min(wx, wy)
+        amp = rng.uniform(0.3, 1.0) * (max_depth / 6.0) * rng.choice([-1.0, 1.0])
+        bumps.append((float(bx), float(by), float(amp), float(sig)))
+    ripple = (0.05 * max_depth / 6.0, 0.12 * min(wx, wy), float(rng.uniform(0, np.pi)))
+    return Terrain(plan.water_level, land_height, max_depth, float(x_land), float(x_deep), tuple(bumps), ripple)
+
+
+def check_points(terrain: Terrain, block: Block, count: int, seed: int, min_views: int = 3,
+                 margin: float = 0.05) -> list[tuple[str, float, float, float]]:
+    """Random points on the terrain seen (straight rays, inside a border margin) by ``min_views`` photos.
+
+    Named ``sea_NNN`` below the water and ``land_NNN`` above; about half of each when both exist.
+    """
+    rng = np.random.default_rng(seed + 2000)
+    ext = footprint_extent(block, terrain.water_level, margin=0.0)
+    cand = rng.uniform([ext[0], ext[2]], [ext[1], ext[3]], size=(count * 40, 2))
+    z = terrain.height(cand[:, 0], cand[:, 1])
+    pts = np.column_stack([cand, z])
+    views = np.zeros(len(pts), dtype=int)
+    for im in block.images:
+        cam = block.camera_of(im)
+        px = project(cam, im.pose, pts)
+        views += in_image(cam, px, margin=margin * min(cam.width, cam.height))
+    pts = pts[views >= min_views]
+    wet = pts[pts[:, 2] < terrain.water_level]
+    dry = pts[pts[:, 2] >= terrain.water_level]
+    n_dry = min(len(dry), count // 3)
+    n_wet = min(len(wet), count - n_dry)
+    out = [(f"sea_{i + 1:03d}", *map(float, p)) for i, p in enumerate(wet[:n_wet])]
+    out += [(f"land_{i + 1:03d}", *map(float, p)) for i, p in enumerate(dry[:n_dry])]
+    return out
+
+
+@dataclass(frozen=True)
+class Survey:
+    """Everything the renderer needs and everything the benchmarks compare with."""
+
+    plan: FlightPlan
+    terrain: Terrain
+    block: Block
+    ior: float
+    extent: tuple[float, float, float, float]   # terrain mesh / truth raster extent
+
+    def describe(self) -> dict:
+        return {"plan": asdict(self.plan), "terrain": asdict(self.terrain), "ior": self.ior,
+                "extent": list(self.extent), "gsd": self.plan.gsd, "water_level": self.plan.water_level}
+
+
+def make_survey(plan: FlightPlan, ior: float, land_height: float = 3.0, max_depth: float = 6.0) -> Survey:
+    n = check_ior(ior)
+    block = flight_block(plan)
+    terrain = make_terrain(plan, block, land_height, max_depth)
+    extent = footprint_extent(block, plan.water_level - max_depth - land_height, margin=0.15)
+    return Survey(plan, terrain, block, n, extent)
+
+
+def terrain_from_json(d: dict) -> Terrain:
+    t = dict(d)
+    t["bumps"] = tuple(tuple(b) for b in t.get("bumps", ()))
+    t["ripple"] = tuple(t.get("ripple", (0.0, 1.0, 0.0)))
+    return Terrain(**t)
+
+
+def read_scene_json(path: str) -> dict:
+    with open(path, encoding="utf-8") as fh:
+        return json.load(fh)

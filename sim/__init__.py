@@ -1,0 +1,1 @@
+"""Ground-truth simulation with Cycles (needs bpy: Blender or the bpy module)."""

@@ -1,0 +1,306 @@
+"""Render a simulated survey with Cycles through a real refracting water surface (bpy).
+
+Ground truth no code of ours computes: the seabed and beach are a triangle mesh of
+the analytic terrain (``core.scene``), shaded by an emission shader driven by
+procedural noise (features at the GSD scale, no lighting, so wet and dry renders
+differ only by the geometry of the rays), under a plane with a Refraction BSDF
+(IOR n, roughness 0, white). The cameras are Blender cameras matching the COLMAP
+pinhole exactly (focal in pixels, principal point at the image centre); lens
+distortion, when asked for, is applied afterwards by resampling a render with a
+margin, so the photos follow the recorded OPENCV model exactly.
+
+Everything happens in a scene of its own that is removed afterwards, so running
+this inside a user's Blender session leaves their file as it was.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import tempfile
+from dataclasses import dataclass
+from typing import Callable
+
+import bpy
+import cv2
+import mathutils
+import numpy as np
+
+from ..core.atomic import atomic_path
+from ..core.camera import Camera
+from ..core.scene import Survey
+
+_BLENDER_FROM_COLMAP = np.diag([1.0, -1.0, -1.0])   # camera axes: COLMAP (y down, z forward) -> Blender
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    samples: int = 32
+    mesh_cells: int = 900      # terrain mesh vertices along the longer side
+    threads: int = 0           # 0: all cores
+    jpeg_quality: int = 0      # 0: PNG photos, otherwise JPEG of this quality
+
+
+def _terrain_mesh(survey: Survey, cells: int) -> bpy.types.Mesh:
+    xmin, xmax, ymin, ymax = survey.extent
+    step = max(xmax - xmin, ymax - ymin) / cells
+    nx, ny = int(np.ceil((xmax - xmin) / step)) + 1, int(np.ceil((ymax - ymin) / step)) + 1
+    xs, ys = np.linspace(xmin, xmax, nx), np.linspace(ymin, ymax, ny)
+    gx, gy = np.meshgrid(xs, ys)
+    gz = survey.terrain.height(gx, gy)
+    verts = np.column_stack([gx.ravel(), gy.ravel(), gz.ravel()]).astype(np.float32)
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    quads = np.stack([idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]], axis=-1).reshape(-1, 4)
+    mesh = bpy.data.meshes.new("bathywarp_sim_terrain")
+    mesh.vertices.add(len(verts))
+    mesh.vertices.foreach_set("co", verts.ravel())
+    mesh.loops.add(quads.size)
+    mesh.loops.foreach_set("vertex_index", quads.ravel().astype(np.int32))
+    mesh.polygons.add(len(quads))
+    mesh.polygons.foreach_set("loop_start", (np.arange(len(quads)) * 4).astype(np.int32))
+    mesh.polygons.foreach_set("use_smooth", np.zeros(len(quads), dtype=bool))
+    mesh.update(calc_edges=True)
+    mesh.validate()
+    return mesh
+
+
+def _seabed_material(gsd: float, seed: int) -> bpy.types.Material:
+    mat = bpy.data.materials.new("bathywarp_sim_seabed")
+    mat.use_nodes = True
+    nt = mat.node_tree
+    nt.nodes.clear()
+    coord = nt.nodes.new("ShaderNodeTexCoord")
+    rng = np.random.default_rng(seed)
+
+    def noise(scale: float, detail: float, rough: float):
+        shift = nt.nodes.new("ShaderNodeMapping")     # the seed: a random offset of the 3D noise
+        shift.inputs["Location"].default_value = tuple(rng.uniform(-1e3, 1e3, 3))
+        nt.links.new(coord.outputs["Object"], shift.inputs["Vector"])
+        n = nt.nodes.new("ShaderNodeTexNoise")
+        n.noise_dimensions = "3D"
+        n.inputs["Scale"].default_value = scale
+        n.inputs["Detail"].default_value = detail
+        n.inputs["Roughness"].default_value = rough
+        nt.links.new(shift.outputs["Vector"], n.inputs["Vector"])
+        return n
+
+    # Fine texture: octaves from ~12 GSD down to ~3 GSD; coarse: patches of ~300 GSD.
+    fine = noise(1.0 / (12.0 * gsd), 2.0, 0.9)
+    coarse = noise(1.0 / (300.0 * gsd), 3.0, 0.6)
+    contrast = nt.nodes.new("ShaderNodeBrightContrast")
+    contrast.inputs["Contrast"].default_value = 1.6
+    nt.links.new(fine.outputs["Color"], contrast.inputs["Color"])
+    mix = nt.nodes.new("ShaderNodeMix")
+    mix.data_type = "RGBA"
+    mix.blend_type = "MULTIPLY"
+    mix.inputs["Factor"].default_value = 1.0
+    nt.links.new(contrast.outputs["Color"], mix.inputs["A"])
+    nt.links.new(coarse.outputs["Color"], mix.inputs["B"])
+    tint = nt.nodes.new("ShaderNodeMix")          # sand-coloured, never saturating
+    tint.data_type = "RGBA"
+    tint.blend_type = "MULTIPLY"
+    tint.inputs["Factor"].default_value = 1.0
+    tint.inputs["B"].default_value = (1.0, 0.85, 0.6, 1.0)
+    nt.links.new(mix.outputs["Result"], tint.inputs["A"])
+    emit = nt.nodes.new("ShaderNodeEmission")
+    emit.inputs["Strength"].default_value = 2.2
+    nt.links.new(tint.outputs["Result"], emit.inputs["Color"])
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    nt.links.new(emit.outputs["Emission"], out.inputs["Surface"])
+    return mat
+
+
+def _water_material(ior: float) -> bpy.types.Material:
+    mat = bpy.data.materials.new("bathywarp_sim_water")
+    mat.use_nodes = True
+    nt = mat.node_tree
+    nt.nodes.clear()
+    bsdf = nt.nodes.new("ShaderNodeBsdfRefraction")
+    bsdf.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    bsdf.inputs["Roughness"].default_value = 0.0
+    bsdf.inputs["IOR"].default_value = ior
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    nt.links.new(bsdf.outputs[0], out.inputs["Surface"])
+    return mat
+
+
+def _water_mesh(survey: Survey) -> bpy.types.Mesh:
+    xmin, xmax, ymin, ymax = survey.extent
+    pad = 0.5 * max(xmax - xmin, ymax - ymin)
+    z = survey.plan.water_level
+    verts = [(xmin - pad, ymin - pad, z), (xmax + pad, ymin - pad, z), (xmax + pad, ymax + pad, z),
+             (xmin - pad, ymax + pad, z)]
+    mesh = bpy.data.meshes.new("bathywarp_sim_water")
+    mesh.from_pydata(verts, [], [(0, 1, 2, 3)])   # counter-clockwise from above: normal +Z, into the air
+    mesh.update()
+    return mesh
+
+
+def _margin(camera: Camera) -> int:
+    """Render margin (px) that covers where a distorted photo's pixels come from."""
+    if not camera.has_distortion:
+        return 0
+    w, h = camera.width, camera.height
+    t = np.linspace(0, 1, 64)
+    border = np.concatenate([np.column_stack([t * w, 0 * t]), np.column_stack([t * w, h + 0 * t]),
+                             np.column_stack([0 * t, t * h]), np.column_stack([w + 0 * t, t * h])])
+    fx, fy = camera.focal
+    cx, cy = camera.principal_point
+    xy = camera.cam_from_img(border)
+    ideal = np.column_stack([xy[:, 0] * fx + cx, xy[:, 1] * fy + cy])
+    return int(np.ceil(np.max(np.abs(ideal - border)))) + 4
+
+
+def _distort(render: np.ndarray, camera: Camera, margin: int) -> np.ndarray:
+    """Resample an ideal pinhole render (with ``margin``) into the distorted photo."""
+    w, h = camera.width, camera.height
+    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    xy = camera.cam_from_img(np.column_stack([u.ravel(), v.ravel()]))
+    fx, fy = camera.focal
+    cx, cy = camera.principal_point
+    map_x = (xy[:, 0] * fx + cx + margin - 0.5).reshape(h, w).astype(np.float32)
+    map_y = (xy[:, 1] * fy + cy + margin - 0.5).reshape(h, w).astype(np.float32)
+    return cv2.remap(render, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence Cycles' per-frame log lines on stdout (the CLI's last stdout line is its JSON)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    with open(os.devnull, "w") as null:
+        os.dup2(null.fileno(), fd)
+        try:
+            yield
+        finally:
+            os.dup2(saved, fd)
+            os.close(saved)
+
+
+def render_survey(survey: Survey, folder: str, water: bool, settings: RenderSettings = RenderSettings(),
+                  progress: Callable[[int, int, str], None] | None = None,
+                  cancelled: Callable[[], bool] | None = None) -> list[str]:
+    """Render every photo of the survey into ``folder`` (skipping finished ones); returns the paths."""
+    os.makedirs(folder, exist_ok=True)
+    plan = survey.plan
+    camera = survey.block.cameras[1]
+    margin = _margin(camera)
+    ext = ".jpg" if settings.jpeg_quality else ".png"
+    todo = []
+    paths = []
+    for im in survey.block.images:
+        path = os.path.join(folder, os.path.splitext(im.name)[0] + ext)
+        paths.append(path)
+        if not os.path.isfile(path):
+            todo.append((im, path))
+    if not todo:
+        return paths
+    scene = bpy.data.scenes.new("bathywarp_sim")
+    created: list = []
+    try:
+        scene.render.engine = "CYCLES"
+        scene.cycles.device = "CPU"
+        scene.cycles.samples = settings.samples
+        scene.cycles.use_adaptive_sampling = False
+        scene.cycles.use_denoising = False
+        scene.cycles.max_bounces = 4
+        scene.cycles.diffuse_bounces = 0
+        scene.cycles.glossy_bounces = 0
+        scene.cycles.transmission_bounces = 4
+        scene.cycles.transparent_max_bounces = 2
+        scene.cycles.caustics_reflective = False
+        scene.cycles.caustics_refractive = True
+        scene.cycles.pixel_filter_type = "GAUSSIAN"
+        scene.cycles.filter_width = 1.0
+        scene.cycles.seed = plan.seed
+        scene.render.threads_mode = "FIXED" if settings.threads else "AUTO"
+        if settings.threads:
+            scene.render.threads = settings.threads
+        scene.render.use_persistent_data = True
+        scene.render.resolution_x = camera.width + 2 * margin
+        scene.render.resolution_y = camera.height + 2 * margin
+        scene.render.resolution_percentage = 100
+        scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
+        scene.render.film_transparent = False
+        scene.view_settings.view_transform = "Standard"
+        scene.view_settings.look = "None"
+        scene.view_settings.exposure = 0.0
+        scene.view_settings.gamma = 1.0
+        scene.render.image_settings.file_format = "PNG"
+        scene.render.image_settings.color_mode = "RGB"
+        scene.render.image_settings.color_depth = "8"
+        world = bpy.data.worlds.new("bathywarp_sim_world")
+        created.append(world)
+        world.use_nodes = True
+        world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+        scene.world = world
+
+        mesh = _terrain_mesh(survey, settings.mesh_cells)
+        mat = _seabed_material(plan.gsd, plan.seed)
+        mesh.materials.append(mat)
+        terrain = bpy.data.objects.new("bathywarp_sim_terrain", mesh)
+        scene.collection.objects.link(terrain)
+        created += [terrain, mesh, mat]
+        if water:
+            wmesh = _water_mesh(survey)
+            wmat = _water_material(survey.ior)
+            wmesh.materials.append(wmat)
+            wobj = bpy.data.objects.new("bathywarp_sim_water", wmesh)
+            scene.collection.objects.link(wobj)
+            created += [wobj, wmesh, wmat]
+
+        cam_data = bpy.data.cameras.new("bathywarp_sim_camera")
+        cam_data.type = "PERSP"
+        cam_data.sensor_fit = "HORIZONTAL"
+        width_px = camera.width + 2 * margin
+        fx, fy = camera.focal
+        cam_data.sensor_width = 36.0
+        cam_data.lens = fx / width_px * 36.0
+        if not np.allclose(camera.principal_point, (camera.width / 2.0, camera.height / 2.0)) or fx != fy:
+            raise ValueError("the simulator's camera has square pixels and a centred principal point")
+        cam_data.clip_start = 0.1
+        cam_data.clip_end = 10.0 * (plan.height + survey.terrain.max_depth + survey.terrain.land_height)
+        cam_obj = bpy.data.objects.new("bathywarp_sim_camera", cam_data)
+        scene.collection.objects.link(cam_obj)
+        scene.camera = cam_obj
+        created += [cam_obj, cam_data]
+
+        for k, (im, path) in enumerate(todo):
+            if cancelled is not None and cancelled():
+                break
+            m = np.eye(4)
+            m[:3, :3] = im.pose.rotation @ _BLENDER_FROM_COLMAP
+            m[:3, 3] = im.pose.centre
+            cam_obj.matrix_world = mathutils.Matrix(m.tolist())
+            fd, tmp = tempfile.mkstemp(prefix=".render-", suffix=".png", dir=folder)
+            os.close(fd)
+            try:
+                scene.render.filepath = tmp
+                with _quiet_stdout():
+                    bpy.ops.render.render(write_still=True, scene=scene.name)
+                rendered = cv2.imread(tmp, cv2.IMREAD_COLOR)
+            finally:
+                os.remove(tmp)
+            if rendered is None:
+                raise OSError(f"{path}: Cycles produced no image")
+            photo = _distort(rendered, camera, margin) if margin else rendered
+            params = [cv2.IMWRITE_JPEG_QUALITY, settings.jpeg_quality] if settings.jpeg_quality else []
+            with atomic_path(path, suffix=ext) as tmp:
+                if not cv2.imwrite(tmp, photo, params):
+                    raise OSError(f"{path}: could not write the rendered photo")
+            if progress is not None:
+                progress(k + 1, len(todo), os.path.basename(path))
+    finally:
+        bpy.data.scenes.remove(scene)
+        objects = [b for b in created if isinstance(b, bpy.types.Object)]
+        for block in objects + [b for b in created if not isinstance(b, bpy.types.Object)]:
+            collection = {bpy.types.Object: bpy.data.objects, bpy.types.Mesh: bpy.data.meshes,
+                          bpy.types.Material: bpy.data.materials, bpy.types.Camera: bpy.data.cameras,
+                          bpy.types.World: bpy.data.worlds}[type(block)]
+            collection.remove(block)
+    return paths

@@ -1,0 +1,74 @@
+"""``bathywarp simulate OUT``: render a ground-truth through-water survey block.
+
+Writes into OUT::
+
+    photos/            the photos through water (or without water with --dry)
+    photos_dry/        the same cameras without water (with --also-dry)
+    colmap/            the true cameras and poses, COLMAP binary model
+    cameras.xml        the same, Metashape camera XML
+    truth_dsm.tif      the true surface (seabed and beach), GeoTIFF, cells of about one GSD
+    checkpoints.csv    check points on the seabed (sea_NNN) and the land (land_NNN): id,x,y,z
+    survey.json        water level, refractive index, GSD, flight, terrain, render settings
+
+Rerunning the same command renders only the photos that are missing.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict
+
+from ..core.atomic import atomic_path
+from ..core.block import Block, BlockImage
+from ..core.checkpoints import write_checkpoints
+from ..core.errors import SettingsError
+from ..core.io_colmap import write_colmap
+from ..core.io_geotiff import write_geotiff
+from ..core.io_metashape import write_metashape_xml
+from ..core.progress import Progress, CancelCheck, check_cancel
+from ..core.scene import FlightPlan, check_points, make_survey
+from .cycles import RenderSettings, render_survey
+
+
+def simulate(out: str, plan: FlightPlan, ior: float, dry: bool = False, also_dry: bool = False,
+             land_height: float = 3.0, max_depth: float = 6.0, checkpoints: int = 40,
+             settings: RenderSettings = RenderSettings(), progress: Progress | None = None,
+             cancelled: CancelCheck | None = None) -> dict:
+    survey = make_survey(plan, ior, land_height, max_depth)
+    desc = survey.describe()
+    desc["render"] = asdict(settings)
+    desc["photos_have_water"] = not dry
+    meta_path = os.path.join(out, "survey.json")
+    if os.path.isfile(meta_path):
+        with open(meta_path, encoding="utf-8") as fh:
+            old = json.load(fh)
+        if {k: old.get(k) for k in desc} != json.loads(json.dumps(desc)):
+            raise SettingsError(f"{out} holds a different simulated block (survey.json differs): "
+                                "choose another folder or delete it")
+    os.makedirs(out, exist_ok=True)
+    block = survey.block
+    ext = ".jpg" if settings.jpeg_quality else ".png"
+    block = Block(block.cameras, [BlockImage(os.path.splitext(im.name)[0] + ext, im.camera_id, im.pose)
+                                  for im in block.images], block.origin, block.crs, block.source)
+    write_colmap(block, os.path.join(out, "colmap"))
+    write_metashape_xml(block, os.path.join(out, "cameras.xml"))
+    truth = survey.terrain.raster(survey.extent, plan.gsd)
+    write_geotiff(truth, os.path.join(out, "truth_dsm.tif"))
+    write_checkpoints(os.path.join(out, "checkpoints.csv"), check_points(survey.terrain, block, checkpoints, plan.seed))
+    with atomic_path(meta_path, ".json") as tmp, open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(desc, fh, indent=1)
+    jobs = [("photos", not dry)] + ([("photos_dry", False)] if also_dry and not dry else [])
+    total = len(block.images) * len(jobs)
+    done = 0
+    for folder, water in jobs:
+        check_cancel(cancelled, "rendering")
+
+        def step(k: int, n: int, name: str, base: int = done, label: str = folder) -> None:
+            if progress is not None:
+                progress(base + k, total, f"{label}/{name}")
+
+        render_survey(survey, os.path.join(out, folder), water, settings, step, cancelled)
+        done += len(block.images)
+    check_cancel(cancelled, "rendering")
+    return {"out": out, "photos": len(block.images), "gsd": plan.gsd, "water_level": plan.water_level,
+            "ior": survey.ior, "folders": [f for f, _ in jobs]}
