@@ -1,0 +1,255 @@
+"""A DSM from photos with known poses: pairs → SGM → points → a robust raster (METHOD §5).
+
+Every pair's points are reduced to one value per cell (their median), then the
+cells are fused across pairs by the median, outliers against the local median
+are dropped, and only small holes are filled. With a water surface and an
+index the matches are triangulated with refracted rays: the direct correction.
+"""
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from .block import Block
+from .camera import backproject
+from .errors import InputError, SettingsError
+from .intersect import intersect_lines
+from .matcher import MatchSettings, Pair, ground_points, match_pair, rectify, select_pairs, triangulate_disparity
+from .photos import read_gray
+from .progress import CancelCheck, Progress, check_cancel
+from .raster import Raster
+from .surface import WaterSurface
+
+
+@dataclass
+class DsmResult:
+    raster: Raster
+    pairs: int
+    points: int
+    seconds: float
+    notes: list[str] = field(default_factory=list)
+
+    def stats(self) -> dict:
+        v = self.raster.valid
+        return {"pairs": self.pairs, "points": self.points, "cells": int(v.size), "valid_cells": int(v.sum()),
+                "seconds": round(self.seconds, 2), "notes": list(self.notes)}
+
+
+def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float, float] = (1.0, 99.0)) -> tuple[float, float]:
+    """Ground height range of the block from SIFT matches between nearby photos (straight rays)."""
+    ims = block.images
+    centres = block.centres
+    pairs = []
+    for i in range(len(ims)):
+        d = np.linalg.norm(centres - centres[i], axis=1)
+        d[i] = np.inf
+        j = int(np.argmin(d))
+        pairs.append((min(i, j), max(i, j)))
+    pairs = sorted(set(pairs), key=lambda p: p[0])[:: max(1, len(set(pairs)) // max_pairs)][:max_pairs]
+    sift = cv2.SIFT_create(nfeatures=3000)
+    z = []
+    for i, j in pairs:
+        feats = []
+        for k in (i, j):
+            im = ims[k]
+            gray = read_gray(im.path, block.camera_of(im))
+            scale = min(1.0, 1600.0 / max(gray.shape))
+            small = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else gray
+            kp, desc = sift.detectAndCompute(small, None)
+            xy = np.array([p.pt for p in kp], dtype=np.float64).reshape(-1, 2)
+            feats.append(((xy + 0.5) / scale, desc))     # OpenCV pixels of the small image → COLMAP
+        if feats[0][1] is None or feats[1][1] is None or len(feats[0][1]) < 8 or len(feats[1][1]) < 8:
+            continue
+        matches = cv2.BFMatcher(cv2.NORM_L2).knnMatch(feats[0][1], feats[1][1], k=2)
+        good = [m[0] for m in matches if len(m) == 2 and m[0].distance < 0.75 * m[1].distance]
+        if len(good) < 8:
+            continue
+        a = feats[0][0][[m.queryIdx for m in good]]
+        b = feats[1][0][[m.trainIdx for m in good]]
+        da = backproject(block.camera_of(ims[i]), ims[i].pose, a)
+        db = backproject(block.camera_of(ims[j]), ims[j].pose, b)
+        o = np.stack([np.broadcast_to(ims[i].pose.centre, da.shape), np.broadcast_to(ims[j].pose.centre, db.shape)], 1)
+        pts, _, res = intersect_lines(o, np.stack([da, db], axis=1))
+        gsd = block.mean_gsd(float(np.nanmedian(pts[:, 2]))) if np.isfinite(pts[:, 2]).any() else np.inf
+        keep = np.isfinite(pts[:, 2]) & (np.nanmax(res, axis=1) < 3.0 * gsd)
+        below = keep & (pts[:, 2] < np.min(centres[:, 2]))
+        z.append(pts[below, 2])
+    z = np.concatenate(z) if z else np.zeros(0)
+    if z.size < 20:
+        raise InputError(block.source, "could not find enough feature matches between neighbouring photos to "
+                         "estimate the ground height: give --z-range ZMIN ZMAX")
+    lo, hi = np.percentile(z, percentiles)
+    return float(lo), float(hi)
+
+
+def dsm_grid(block: Block, z_range: tuple[float, float], cell: float) -> Raster:
+    """The empty raster covering every photo's footprint over the height range, snapped to ``cell``."""
+    pts = np.concatenate([ground_points(block.camera_of(im), im.pose, z, step=32)
+                          for im in block.images for z in z_range])
+    xmin, ymin = np.floor(pts[:, :2].min(axis=0) / cell) * cell
+    xmax, ymax = np.ceil(pts[:, :2].max(axis=0) / cell) * cell
+    cols, rows = int(round((xmax - xmin) / cell)), int(round((ymax - ymin) / cell))
+    if cols * rows > 400_000_000:
+        raise SettingsError(f"a DSM of {cols}x{rows} cells is too large; give a larger cell size")
+    return Raster.empty(float(xmin), float(ymax), cols, rows, cell, crs=block.crs)
+
+
+def _cell_medians(points: NDArray[np.float64], grid: Raster) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+    """(cell index, median z) of the cells this point set touches."""
+    col = np.floor((points[:, 0] - grid.x0) / grid.dx).astype(np.int64)
+    row = np.floor((grid.y0 - points[:, 1]) / grid.dy).astype(np.int64)
+    rows, cols = grid.shape
+    ok = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+    idx, z = row[ok] * cols + col[ok], points[ok, 2]
+    return _group_median(idx, z)
+
+
+def _group_median(idx: NDArray[np.int64], z: NDArray) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
+    if idx.size == 0:
+        return idx, z.astype(np.float32)
+    order = np.lexsort((z, idx))
+    idx, z = idx[order], z[order]
+    starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
+    counts = np.diff(np.r_[starts, idx.size])
+    lo = starts + (counts - 1) // 2
+    hi = starts + counts // 2
+    return idx[starts], (0.5 * (z[lo] + z[hi])).astype(np.float32)
+
+
+def _nan_median_filter(data: NDArray[np.float64], size: int) -> NDArray[np.float64]:
+    """Median over a size×size window ignoring NaN (via a stack of shifted copies)."""
+    r = size // 2
+    padded = np.pad(data, r, constant_values=np.nan)
+    h, w = data.shape
+    stack = np.stack([padded[dy:dy + h, dx:dx + w] for dy in range(size) for dx in range(size)])
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmedian(stack, axis=0)
+
+
+def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int = 64,
+                   outlier: float | None = None) -> tuple[NDArray[np.float64], int, int]:
+    """Drop cells far from their 5×5 median, fill holes of at most ``max_hole_cells``; returns counts too."""
+    out = data.copy()
+    med = _nan_median_filter(out, 5)
+    limit = outlier if outlier is not None else 4.0 * cell
+    bad = np.isfinite(out) & (np.abs(out - med) > limit)
+    out[bad] = np.nan
+    holes = ~np.isfinite(out)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(holes.astype(np.uint8), connectivity=4)
+    small = np.zeros(n, dtype=bool)
+    h, w = out.shape
+    for k in range(1, n):
+        x, y, bw, bh, area = stats[k]
+        small[k] = area <= max_hole_cells and x > 0 and y > 0 and x + bw < w and y + bh < h
+    fill = small[labels] & holes
+    todo = fill.copy()
+    kernel = np.ones((3, 3), np.float32)
+    while todo.any():
+        valid = np.isfinite(out)
+        total = cv2.filter2D(np.where(valid, out, 0.0), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        count = cv2.filter2D(valid.astype(np.float64), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        ready = todo & (count > 0)
+        if not ready.any():
+            break
+        out[ready] = total[ready] / count[ready]      # grow inwards from the hole's rim
+        todo &= ~ready
+    return out, int(bad.sum()), int(fill.sum())
+
+
+def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = None,
+              z_range: tuple[float, float] | None = None, surface: WaterSurface | None = None,
+              ior: float | None = None, settings: MatchSettings = MatchSettings(), threads: int | None = None,
+              progress: Progress | None = None, cancelled: CancelCheck | None = None) -> DsmResult:
+    """Dense DSM of the block's photos (``block`` must have photo paths). See the module docstring."""
+    t0 = time.perf_counter()
+    missing = [im.name for im in block.images if not im.path]
+    if missing:
+        raise InputError(block.source, f"photos not attached for {len(missing)} image(s), e.g. {missing[0]}")
+    notes = []
+    if z_range is None:
+        z_range = estimate_z_range(block)
+    z_lo, z_hi = float(min(z_range)), float(max(z_range))
+    pad = 0.25 * (z_hi - z_lo) + 0.5
+    if surface is not None and ior is not None:
+        # Refracted matches lie deeper than straight ones: widen the search downwards.
+        z_w = float(surface.height_at(0.0, 0.0))
+        z_lo = min(z_lo, z_w - (ior + 0.2) * max(0.0, z_w - z_lo))
+    search = (z_lo - pad, z_hi + pad)
+    z_mid = 0.5 * (z_lo + z_hi)
+    if grid is None:
+        if cell is None:
+            cell = block.mean_gsd(z_mid)
+        if not cell > 0:
+            raise SettingsError(f"DSM cell size {cell} must be positive")
+        grid = dsm_grid(block, (z_lo, z_hi), cell)
+    pairs = select_pairs(block, z_mid, settings)
+    if not pairs:
+        raise InputError(block.source, "no pair of photos overlaps with a useful baseline")
+    cache: dict[int, np.ndarray] = {}
+
+    def gray(k: int) -> np.ndarray:
+        if k not in cache:
+            im = block.images[k]
+            cache[k] = read_gray(im.path, block.camera_of(im))
+        return cache[k]
+
+    def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
+        il, ir = block.images[pair.left], block.images[pair.right]
+        rect = rectify(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose)
+        if min(rect.size) < 16:
+            return np.zeros(0, np.int64), np.zeros(0, np.float32), 0
+        depth = _rect_depth_range(block, pair, rect, search)
+        disp = match_pair(gray(pair.left), gray(pair.right), rect, depth, settings)
+        pts = triangulate_disparity(rect, disp, surface, ior)
+        pts = pts[(pts[:, 2] >= search[0]) & (pts[:, 2] <= search[1])]
+        idx, z = _cell_medians(pts, grid)
+        return idx, z, len(pts)
+
+    order = sorted(range(len(pairs)), key=lambda k: (pairs[k].left, pairs[k].right))
+    for k in range(len(block.images)):      # read every photo once, checking sizes, before matching
+        gray(k)
+    results = []
+    n_threads = threads or min(4, os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=n_threads) as pool:
+        futures = [pool.submit(one, pairs[k]) for k in order]
+        for done, fut in enumerate(futures, start=1):
+            if cancelled is not None and cancelled():
+                for f in futures:
+                    f.cancel()
+                check_cancel(cancelled, "dense matching")
+            results.append(fut.result())
+            if progress is not None:
+                progress(done, len(pairs), f"pair {done}")
+    idx = np.concatenate([r[0] for r in results])
+    z = np.concatenate([r[1] for r in results])
+    n_points = int(sum(r[2] for r in results))
+    cells, med = _group_median(idx, z.astype(np.float64))
+    data = np.full(grid.shape[0] * grid.shape[1], np.nan)
+    data[cells] = med
+    data = data.reshape(grid.shape)
+    data, n_out, n_fill = clean_and_fill(data, grid.cell)
+    notes.append(f"{n_out} outlier cells dropped, {n_fill} hole cells filled")
+    return DsmResult(grid.with_data(data), len(pairs), n_points, time.perf_counter() - t0, notes)
+
+
+def _rect_depth_range(block: Block, pair: Pair, rect, search: tuple[float, float]) -> tuple[float, float]:
+    """Rectified depths of the left photo's view of the planes at the search heights."""
+    im = block.images[pair.left]
+    cam = block.camera_of(im)
+    depths = []
+    for z in search:
+        pts = ground_points(cam, im.pose, z, step=32)
+        depths.append((pts - rect.centres[0]) @ rect.rotation[:, 2])
+    d = np.concatenate(depths)
+    d = d[d > 0]
+    return float(d.min()) * 0.97, float(d.max()) * 1.03

@@ -1,0 +1,227 @@
+"""The embedded dense matcher: stereo pairs with known poses → 3D points (METHOD §5).
+
+For a pair of photos: a common rectifying rotation (x along the baseline, z the
+mean viewing direction), rectification maps built through the cameras' own models
+(distortion included, no OpenCV camera conversion), OpenCV semi-global matching
+with its left-right check and uniqueness test, and triangulation of every matched
+pixel: straight rays in closed form, or refracted rays at the water (000 Eqs. 8-11)
+for the direct, one-pass correction.
+
+Rectified pixel coordinates follow OpenCV (pixel centres at integers); the maps
+convert to the photos' COLMAP coordinates through :func:`to_opencv_pixels`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from .block import Block
+from .camera import Camera, Pose, backproject, project, to_opencv_pixels
+from .intersect import triangulate
+from .surface import WaterSurface
+
+MAX_RECT_SCALE = 1.6       # a rectified image is at most this much larger than the photo (per side)
+
+
+@dataclass(frozen=True)
+class Pair:
+    left: int                 # indices into block.images
+    right: int
+    base_ratio: float         # baseline / distance to the ground
+    overlap: float            # share of the left footprint seen by the right photo
+
+
+@dataclass(frozen=True)
+class MatchSettings:
+    block_size: int = 5
+    uniqueness: int = 10
+    speckle_window: int = 100
+    speckle_range: int = 2
+    disp12_max_diff: int = 1
+    min_base_ratio: float = 0.08
+    max_base_ratio: float = 1.0
+    min_overlap: float = 0.3
+    pairs_per_image: int = 4
+
+
+def ground_points(camera: Camera, pose: Pose, z: float, step: int = 16) -> NDArray[np.float64]:
+    """Where a grid of the photo's pixels meets the plane Z = z (straight rays)."""
+    xs = np.linspace(0, camera.width, max(2, camera.width // step))
+    ys = np.linspace(0, camera.height, max(2, camera.height // step))
+    gx, gy = np.meshgrid(xs, ys)
+    d = backproject(camera, pose, np.column_stack([gx.ravel(), gy.ravel()]))
+    t = (z - pose.centre[2]) / d[:, 2]
+    return pose.centre + t[:, None] * d
+
+
+def select_pairs(block: Block, z_ground: float, settings: MatchSettings = MatchSettings()) -> list[Pair]:
+    """Pairs with useful baselines and overlap; each photo in up to ``pairs_per_image`` pairs."""
+    ims = block.images
+    foot = [ground_points(block.camera_of(im), im.pose, z_ground) for im in ims]
+    cand: list[Pair] = []
+    for i in range(len(ims)):
+        for j in range(i + 1, len(ims)):
+            dist = 0.5 * (abs(ims[i].pose.centre[2] - z_ground) + abs(ims[j].pose.centre[2] - z_ground))
+            ratio = float(np.linalg.norm(ims[i].pose.centre - ims[j].pose.centre) / max(dist, 1e-9))
+            if not settings.min_base_ratio <= ratio <= settings.max_base_ratio:
+                continue
+            cam_j = block.camera_of(ims[j])
+            px = project(cam_j, ims[j].pose, foot[i])
+            inside = np.all(np.isfinite(px), axis=1) & (px[:, 0] >= 0) & (px[:, 0] <= cam_j.width) \
+                & (px[:, 1] >= 0) & (px[:, 1] <= cam_j.height)
+            overlap = float(inside.mean())
+            if overlap >= settings.min_overlap:
+                cand.append(Pair(i, j, ratio, overlap))
+    # Prefer wide baselines (precision ~ 1/ratio) with enough overlap.
+    cand.sort(key=lambda p: -(p.overlap * min(p.base_ratio, 0.7)))
+    uses = np.zeros(len(ims), dtype=int)
+    chosen = []
+    for p in cand:
+        if uses[p.left] < settings.pairs_per_image or uses[p.right] < settings.pairs_per_image:
+            chosen.append(p)
+            uses[p.left] += 1
+            uses[p.right] += 1
+    return chosen
+
+
+@dataclass(frozen=True)
+class Rectification:
+    """A rectified pair: shared rotation, focal, row offset; per-photo column offsets and maps."""
+
+    rotation: NDArray[np.float64]         # world-from-rectified (columns: baseline, down, forward)
+    focal: float
+    size: tuple[int, int]                 # (width, height) of both rectified images
+    cx: tuple[float, float]
+    cy: float
+    centres: tuple[NDArray[np.float64], NDArray[np.float64]]
+    maps: tuple[tuple[NDArray[np.float32], NDArray[np.float32]], tuple[NDArray[np.float32], NDArray[np.float32]]]
+
+    @property
+    def baseline(self) -> float:
+        return float(np.linalg.norm(self.centres[1] - self.centres[0]))
+
+    def rays(self, cols: NDArray, rows: NDArray, which: int) -> NDArray[np.float64]:
+        """World directions of rectified pixels of photo ``which`` (0 left, 1 right)."""
+        d = np.column_stack([(cols - self.cx[which]) / self.focal, (rows - self.cy) / self.focal,
+                             np.ones(len(cols))])
+        return d @ self.rotation.T
+
+
+def _border(camera: Camera, n: int = 48) -> NDArray[np.float64]:
+    w, h = camera.width, camera.height
+    t = np.linspace(0.0, 1.0, n)
+    z = np.zeros(n)
+    return np.concatenate([np.column_stack([t * w, z]), np.column_stack([t * w, z + h]),
+                           np.column_stack([z, t * h]), np.column_stack([z + w, t * h])])
+
+
+def rectify(cam_l: Camera, pose_l: Pose, cam_r: Camera, pose_r: Pose) -> Rectification:
+    """Common rectification of two photos (the right photo lies along +x of the rectified frame)."""
+    ex = pose_r.centre - pose_l.centre
+    ex = ex / np.linalg.norm(ex)
+    a = pose_l.rotation[:, 2] + pose_r.rotation[:, 2]
+    ez = a - (a @ ex) * ex
+    ez = ez / np.linalg.norm(ez)
+    ey = np.cross(ez, ex)
+    rot = np.column_stack([ex, ey, ez])
+    focal = float(0.5 * (np.mean(cam_l.focal) + np.mean(cam_r.focal)))
+    boxes = []
+    for cam, pose in ((cam_l, pose_l), (cam_r, pose_r)):
+        d = backproject(cam, pose, _border(cam)) @ rot
+        ahead = d[:, 2] > 1e-6
+        uv = focal * d[ahead, :2] / d[ahead, 2:3]
+        boxes.append((uv[:, 0].min(), uv[:, 0].max(), uv[:, 1].min(), uv[:, 1].max()))
+    v_lo = max(boxes[0][2], boxes[1][2])
+    v_hi = min(boxes[0][3], boxes[1][3])
+    limit_w = MAX_RECT_SCALE * max(cam_l.width, cam_l.height)
+    widths = [min(b[1] - b[0], limit_w) for b in boxes]
+    width = int(np.ceil(max(widths)))
+    height = int(np.ceil(min(max(v_hi - v_lo, 0.0), limit_w)))
+    cxs = tuple(float(-0.5 * (b[0] + b[1]) + width / 2.0) for b in boxes)
+    cy = float(-0.5 * (v_lo + v_hi) + height / 2.0)
+    maps = []
+    cols, rows = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    for k, (cam, pose) in enumerate(((cam_l, pose_l), (cam_r, pose_r))):
+        d = np.stack([(cols - cxs[k]) / focal, (rows - cy) / focal, np.ones_like(cols)], axis=-1).reshape(-1, 3)
+        pts = pose.centre + d @ rot.T            # points one unit ahead, in world
+        px = project(cam, pose, pts)
+        cv = to_opencv_pixels(px)
+        bad = ~np.all(np.isfinite(cv), axis=1)
+        cv[bad] = -10.0
+        maps.append((cv[:, 0].reshape(height, width).astype(np.float32),
+                     cv[:, 1].reshape(height, width).astype(np.float32)))
+    return Rectification(rot, focal, (width, height), cxs, cy, (pose_l.centre, pose_r.centre),
+                         (maps[0], maps[1]))
+
+
+def valid_mask(gray: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """255 where the photo has content: not in a black border (a warp's uncovered area)."""
+    content = (gray > 0).astype(np.uint8)
+    return cv2.dilate(content, np.ones((3, 3), np.uint8)) * 255
+
+
+def disparity_range(rect: Rectification, depth_min: float, depth_max: float) -> tuple[int, int]:
+    """(minDisparity, numDisparities) for rectified depths in [depth_min, depth_max]."""
+    off = rect.cx[0] - rect.cx[1]
+    fb = rect.focal * rect.baseline
+    d_lo = fb / depth_max + off
+    d_hi = fb / depth_min + off
+    lo = int(np.floor(d_lo)) - 2
+    num = int(np.ceil((d_hi + 2 - lo) / 16.0)) * 16
+    return lo, max(16, num)
+
+
+def match_pair(gray_l: NDArray[np.uint8], gray_r: NDArray[np.uint8], rect: Rectification, depth_range: tuple[float, float],
+               settings: MatchSettings = MatchSettings()) -> NDArray[np.float32]:
+    """SGM disparity of the left rectified image (NaN where unmatched)."""
+    w, h = rect.size
+    rl = cv2.remap(gray_l, *rect.maps[0], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    rr = cv2.remap(gray_r, *rect.maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    ml = cv2.remap(valid_mask(gray_l), *rect.maps[0], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    mr = cv2.remap(valid_mask(gray_r), *rect.maps[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    lo, num = disparity_range(rect, *depth_range)
+    bs = settings.block_size
+    sgbm = cv2.StereoSGBM_create(minDisparity=lo, numDisparities=num, blockSize=bs, P1=8 * bs * bs,
+                                 P2=32 * bs * bs, disp12MaxDiff=settings.disp12_max_diff, preFilterCap=63,
+                                 uniquenessRatio=settings.uniqueness, speckleWindowSize=settings.speckle_window,
+                                 speckleRange=settings.speckle_range, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    raw = sgbm.compute(rl, rr).astype(np.float32) / 16.0
+    disp = np.where(raw >= lo, raw, np.nan).astype(np.float32)
+    # The matched right pixel must have content too; the left pixel's window must lie on content.
+    keep = cv2.erode(ml, np.ones((bs, bs), np.uint8)) > 0
+    cols = np.arange(w, dtype=np.float32)[None, :] - np.nan_to_num(disp, nan=-1e6)
+    rc = np.clip(np.rint(cols), 0, w - 1).astype(np.intp)
+    keep &= (cv2.erode(mr, np.ones((bs, bs), np.uint8)) > 0)[np.arange(h)[:, None], rc] & (cols >= 0)
+    disp[~keep] = np.nan
+    return disp
+
+
+def triangulate_disparity(rect: Rectification, disp: NDArray[np.float32], surface: WaterSurface | None = None,
+                          n_water: float | None = None, stride: int = 1) -> NDArray[np.float64]:
+    """3D points (N, 3) of every matched left pixel; refracted rays when a surface and index are given."""
+    rows, cols = np.nonzero(np.isfinite(disp[::stride, ::stride]))
+    rows, cols = rows * stride, cols * stride
+    d = disp[rows, cols].astype(np.float64)
+    c_l = cols.astype(np.float64)
+    c_r = c_l - d
+    r = rows.astype(np.float64)
+    if surface is None or n_water is None:
+        u1 = (c_l - rect.cx[0]) / rect.focal
+        u2 = (c_r - rect.cx[1]) / rect.focal
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = rect.baseline / (u1 - u2)
+        ok = np.isfinite(depth) & (depth > 0)
+        local = np.column_stack([u1, (r - rect.cy) / rect.focal, np.ones_like(u1)])[ok] * depth[ok, None]
+        return rect.centres[0] + local @ rect.rotation.T
+    dirs = np.stack([rect.rays(c_l, r, 0), rect.rays(c_r, r, 1)], axis=1)
+    centres = np.broadcast_to(np.stack(rect.centres)[None], dirs.shape)
+    out = []
+    for s in range(0, len(d), 200_000):      # bounded memory: (chunk, 2, 3, 3) systems
+        res = triangulate(centres[s:s + 200_000], dirs[s:s + 200_000], surface, n_water)
+        out.append(res.points)
+    pts = np.concatenate(out) if out else np.zeros((0, 3))
+    return pts[np.all(np.isfinite(pts), axis=1)]
+

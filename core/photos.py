@@ -1,0 +1,44 @@
+"""Photo files: reading with clear errors, size checks against the camera, grey conversion."""
+from __future__ import annotations
+
+import os
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from .camera import Camera
+from .errors import InputError
+
+PHOTO_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
+
+
+def read_photo(path: str, camera: Camera | None = None) -> NDArray:
+    """The photo as stored (8- or 16-bit, grey or BGR[A]); checked against ``camera``'s size."""
+    if not os.path.isfile(path):
+        raise InputError(path, "photo does not exist")
+    data = np.fromfile(path, dtype=np.uint8)
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None:
+        raise InputError(path, "photo cannot be decoded (not an image, or truncated)")
+    if camera is not None:
+        h, w = image.shape[:2]
+        if (w, h) != (camera.width, camera.height):
+            raise InputError(path, f"photo is {w}x{h} but its camera is {camera.width}x{camera.height}: "
+                             "wrong photos folder, or photos resized after calibration")
+    return image
+
+
+def to_gray8(image: NDArray) -> NDArray[np.uint8]:
+    """8-bit grey for matching (16-bit scaled, alpha dropped)."""
+    if image.ndim == 3:
+        image = cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2GRAY)
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    elif image.dtype != np.uint8:
+        image = cv2.normalize(image.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    return image
+
+
+def read_gray(path: str, camera: Camera | None = None) -> NDArray[np.uint8]:
+    return to_gray8(read_photo(path, camera))
