@@ -244,6 +244,228 @@ def _run_simulate(args: argparse.Namespace) -> dict:
     return res
 
 
+def _add_block_flags(p: argparse.ArgumentParser, dsm: str | None = "required") -> None:
+    g = p.add_argument_group("block")
+    g.add_argument("--images", required=True, metavar="DIR", help="folder of the original photos (never modified)")
+    g.add_argument("--cameras", required=True, metavar="PATH",
+                   help="COLMAP model folder (binary or text) or Metashape camera XML")
+    if dsm == "required":
+        g.add_argument("--dsm", required=True, metavar="FILE", help="DSM: GeoTIFF, ESRI ASCII grid, PLY or XYZ")
+    elif dsm == "optional":
+        g.add_argument("--dsm", metavar="FILE",
+                       help="provisional DSM (GeoTIFF, ASCII grid, PLY, XYZ); default: matched from the photos")
+
+
+def _add_water(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--water-level", type=float, required=required, metavar="Z",
+                   help="height of the water surface, in the block's coordinates")
+    _add_ior(p)
+
+
+def _add_matching(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("dense matching")
+    g.add_argument("--cell", type=float, metavar="M", help="DSM cell size in metres (default: the photos' GSD)")
+    g.add_argument("--z-range", type=float, nargs=2, metavar=("ZMIN", "ZMAX"),
+                   help="heights the ground spans (default: estimated from feature matches)")
+    g.add_argument("--threads", type=int, metavar="N", help="worker threads (default: up to 4)")
+
+
+def _block_from(args: argparse.Namespace):
+    from .loaders import load_cameras
+
+    return load_cameras(args.cameras, args.images)
+
+
+def _add_warp(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "warp", formatter_class=_Formatter, help="warp photos into the photos they would be without water",
+        description=_wrap("""
+            Warp every photo of the block into the photo it would have been without the
+            water (Skarlatos & Agrafiotis 2018, section 2.2). On a grid every --step
+            pixels the photo's rays are cast onto --dsm; pixels whose ray lands above the
+            water do not move. Submerged ones move:
+              paper  radially from the principal point by c_air/c_mixed (Eq. 12), with
+                     the air/water shares of the ray taken from the point's depth;
+              snell  to the straight projection of the point the refracted ray reaches
+                     on the DSM (strict; with the true seabed the result equals a photo
+                     taken without water).
+            The grid map is inverted for resampling (round-trip residual reported) and
+            the photo resampled bicubically; pixels with no source stay black. Outputs
+            keep the name, size, format and bit depth of the input (JPEG: Exif, XMP and
+            ICC carried over); a photo with no submerged pixel is copied unchanged.
+            Rays that miss the DSM leave their pixels as they are and are counted.
+            Finished photos are kept: rerunning resumes."""),
+        epilog=_wrap("""
+            example:
+              bathywarp warp --images photos --cameras sparse/0 --dsm dsm.tif \\
+                  --water-level 0 --ior 1.34 --mode snell --out warped"""))
+    _add_block_flags(p)
+    _add_water(p)
+    p.add_argument("--mode", choices=("paper", "snell"), default="snell", help="warp model (default snell)")
+    p.add_argument("--step", type=float, default=16.0, metavar="PX", help="grid step in pixels (default 16)")
+    p.add_argument("--jpeg-quality", type=int, default=95, metavar="Q", help="quality of warped JPEGs (default 95)")
+    p.add_argument("--threads", type=int, metavar="N", help="photos warped at once (default: up to 4)")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the warped photos (created)")
+    p.add_argument("--json", action="store_true", help="print the per-photo statistics as JSON on the last line")
+    p.set_defaults(func=_run_warp)
+
+
+def _run_warp(args: argparse.Namespace) -> dict:
+    import os
+
+    from .loaders import load_dsm
+    from .photowarp import WarpSettings, warp_block
+    from .progress import ProgressBar
+    from .raycast import RaycastGrid
+    from .surface import WaterSurface
+
+    block = _block_from(args)
+    n = _ior_from(args)
+    dsm = load_dsm(args.dsm, origin=block.origin)
+    stats = warp_block(block, RaycastGrid(dsm), WaterSurface.horizontal(args.water_level), n, args.out,
+                       os.path.join(args.out, ".bathywarp"), WarpSettings(args.mode, args.step, args.jpeg_quality),
+                       threads=args.threads, progress=None if args.json else ProgressBar("warp"))
+    no_dsm = sum(s["no_dsm"] for s in stats)
+    if not args.json:
+        moved = sum(1 for s in stats if not s["copied"])
+        print(f"{len(stats)} photos: {moved} warped, {len(stats) - moved} copied unchanged; written to {args.out}")
+        if no_dsm:
+            print(f"warning: {no_dsm} grid rays missed the DSM; their pixels were left as they are")
+    return {"photos": stats, "no_dsm": no_dsm}
+
+
+def _add_dsm(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "dsm", formatter_class=_Formatter, help="build a DSM from photos with known poses (embedded matcher)",
+        description=_wrap("""
+            Build a DSM on the CPU from photos with known cameras: pairs with useful
+            baselines and overlap are rectified through the cameras' own models,
+            matched by semi-global matching (OpenCV, with left-right and uniqueness
+            checks) and triangulated; each pair's points are reduced to one height per
+            cell and fused across pairs by the median; outliers against the local
+            median are dropped and only small holes are filled.
+
+            With --refraction the matches are triangulated with refracted rays
+            (intersected with the water plane, bent by Snell's law, intersected again):
+            the direct, one-pass correction of the seabed."""),
+        epilog=_wrap("""
+            examples:
+              bathywarp dsm --images photos --cameras sparse/0 --out dsm.tif
+              bathywarp dsm --images photos --cameras cameras.xml --out seabed.tif \\
+                  --refraction --water-level 0 --ior 1.34"""))
+    _add_block_flags(p, dsm=None)
+    p.add_argument("--out", required=True, metavar="FILE", help="output GeoTIFF")
+    _add_matching(p)
+    p.add_argument("--refraction", action="store_true", help="triangulate with refracted rays (needs water level, n)")
+    _add_water(p, required=False)
+    p.add_argument("--json", action="store_true", help="print the statistics as JSON on the last line")
+    p.set_defaults(func=_run_dsm)
+
+
+def _run_dsm(args: argparse.Namespace) -> dict:
+    from .dsm import build_dsm
+    from .io_geotiff import write_geotiff
+    from .progress import ProgressBar
+    from .surface import WaterSurface
+
+    block = _block_from(args)
+    surface = n = None
+    if args.refraction:
+        if args.water_level is None:
+            raise BathywarpError("--refraction needs --water-level")
+        n = _ior_from(args)
+        surface = WaterSurface.horizontal(args.water_level)
+        surface.check_cameras_above(block.centres, block.names)
+    res = build_dsm(block, cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None, surface=surface,
+                    ior=n, threads=args.threads, progress=None if args.json else ProgressBar("match"))
+    o = block.origin
+    write_geotiff(res.raster.shifted(o[0], o[1], o[2]), args.out)
+    st = res.stats()
+    if not args.json:
+        print(f"{st['pairs']} pairs, {st['points']} points, {st['valid_cells']}/{st['cells']} cells of "
+              f"{res.raster.cell:.3f} m; written to {args.out}")
+    return st
+
+
+def _add_correct(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "correct", formatter_class=_Formatter, help="the iterative refraction correction (warp, rebuild the DSM, repeat)",
+        description=_wrap("""
+            Run the iterative photo-warp correction (Skarlatos & Agrafiotis 2018, Fig. 9):
+            the provisional DSM (--dsm, or matched from the original photos) is used to
+            warp every original photo; a new DSM is matched from the warped photos; and
+            again, until the mean absolute change of the submerged DSM falls below
+            --tolerance or after --iterations. --mode direct instead matches the
+            originals once with refracted rays.
+
+            Writes OUT/iter_00/dsm.tif, then OUT/iter_kk/{images/, dsm.tif, stats.json}
+            for each iteration, and OUT/report.json. Rerunning the same command resumes:
+            finished iterations and photos are kept. With --dsm-source external the run
+            stops after an iteration's photos are written with their cameras (COLMAP and
+            Metashape XML, see iter_kk/README.txt); build a DSM elsewhere and rerun with
+            --resume-with DSM.tif."""),
+        epilog=_wrap("""
+            examples:
+              bathywarp correct --images photos --cameras sparse/0 --water-level 0 \\
+                  --salinity 35 --temperature 20 --out run
+              bathywarp correct --images photos --cameras cameras.xml --dsm dsm.tif \\
+                  --water-level 0 --ior 1.34 --mode paper --iterations 3 --out run
+              bathywarp correct ... --dsm-source external --out run     (then)
+              bathywarp correct ... --dsm-source external --out run --resume-with dem1.tif"""))
+    _add_block_flags(p, dsm="optional")
+    _add_water(p)
+    p.add_argument("--mode", choices=("paper", "snell", "direct"), default="snell", help="correction (default snell)")
+    p.add_argument("--iterations", type=int, default=4, metavar="K", help="most iterations (default 4)")
+    p.add_argument("--tolerance", type=float, metavar="M",
+                   help="stop when the submerged DSM's mean absolute change is below M metres (default: the GSD)")
+    p.add_argument("--step", type=float, default=16.0, metavar="PX", help="warp grid step in pixels (default 16)")
+    p.add_argument("--dsm-source", choices=("embedded", "external"), default="embedded",
+                   help="who builds each iteration's DSM (default embedded)")
+    p.add_argument("--resume-with", metavar="DSM", help="the external DSM of the iteration the run waits for")
+    p.add_argument("--reference", metavar="FILE", help="a true surface to report each iteration's accuracy against")
+    _add_matching(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="run folder (created; rerun to resume)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON on the last line")
+    p.set_defaults(func=_run_correct)
+
+
+def _run_correct(args: argparse.Namespace) -> dict:
+    from .loaders import load_dsm
+    from .pipeline import CorrectionSettings, run_correction
+    from .progress import ProgressBar
+
+    block = _block_from(args)
+    settings = CorrectionSettings(water_level=args.water_level, ior=_ior_from(args), mode=args.mode,
+                                  iterations=args.iterations, tolerance=args.tolerance, step=args.step,
+                                  cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None,
+                                  dsm_source=args.dsm_source, threads=args.threads)
+    reference = load_dsm(args.reference, origin=block.origin) if args.reference else None
+    rep = run_correction(block, args.out, settings, provisional_dsm=args.dsm, resume_with=args.resume_with,
+                         reference=reference, progress=None if args.json else ProgressBar("correct"))
+    if not args.json:
+        print(format_report(rep))
+    return rep
+
+
+def format_report(rep: dict) -> str:
+    """The per-iteration table of a correction report, for people."""
+    lines = [f"{'iter':>4} {'mean change':>12} {'mean |chg|':>11} {'RMS chg':>9} {'valid':>6}"
+             + ("  seabed RMSE (m / GSD)   ME (m)" if any("accuracy" in it for it in rep["iterations"]) else "")]
+    for it in rep["iterations"]:
+        ch = it.get("change") or {}
+        f = lambda v: f"{v:12.4f}" if isinstance(v, float) else f"{'-':>12}"  # noqa: E731
+        row = f"{it['iteration']:>4} {f(ch.get('mean'))} {f(ch.get('mean_abs'))[1:]} {f(ch.get('rms'))[3:]} " \
+              f"{it.get('valid_share', 0) * 100:5.1f}%"
+        acc = (it.get("accuracy") or {}).get("seabed")
+        if acc and "rmse" in acc:
+            row += f"  {acc['rmse']:8.4f} / {acc.get('rmse_gsd', float('nan')):5.2f}     {acc['me']:+.4f}"
+        lines.append(row)
+    lines.append(f"status: {rep['status']}")
+    if rep.get("final_dsm"):
+        lines.append(f"final DSM: {rep['final_dsm']}")
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------------------- shared flags
 def _add_ior(p: argparse.ArgumentParser, default: float | None = None) -> None:
     g = p.add_argument_group("refractive index (either --ior, or salinity/temperature/wavelength)")
@@ -269,7 +491,7 @@ def _ior_from(args: argparse.Namespace) -> float:
     return check_ior(refractive_index(args.salinity, args.temperature, args.wavelength))
 
 
-VERBS: list[Callable[[argparse._SubParsersAction], None]] = [_add_theory, _add_index, _add_simulate]
+VERBS: list[Callable[[argparse._SubParsersAction], None]] = [_add_theory, _add_index, _add_simulate, _add_warp, _add_dsm, _add_correct]
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:

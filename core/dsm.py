@@ -136,14 +136,56 @@ def _nan_median_filter(data: NDArray[np.float64], size: int) -> NDArray[np.float
             return np.nanmedian(stack, axis=0)
 
 
+def _grow(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int | None = None) -> None:
+    """Fill the ``todo`` cells in place, ring by ring, with the mean of their valid 3×3 neighbours."""
+    todo = todo & ~np.isfinite(data)
+    kernel = np.ones((3, 3), np.float64)
+    k = 0
+    while todo.any() and (rounds is None or k < rounds):
+        valid = np.isfinite(data)
+        total = cv2.filter2D(np.where(valid, data, 0.0), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        count = cv2.filter2D(valid.astype(np.float64), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        ready = todo & (count > 0)
+        if not ready.any():
+            break
+        data[ready] = total[ready] / count[ready]
+        todo &= ~ready
+        k += 1
+
+
+def extended(raster: Raster, cells: int) -> Raster:
+    """The raster grown outwards by up to ``cells`` cells (edge values carried out, holes closed).
+
+    For the photo warp only: rays near the edge of the matched area, and refracted rays
+    that pass under its edge, then still meet a plausible surface instead of leaving a
+    band of unmoved pixels that would bias the next DSM.
+    """
+    data = raster.data.copy()
+    _grow(data, ~np.isfinite(data), rounds=cells)
+    return raster.with_data(data)
+
+
 def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int = 64,
-                   outlier: float | None = None) -> tuple[NDArray[np.float64], int, int]:
-    """Drop cells far from their 5×5 median, fill holes of at most ``max_hole_cells``; returns counts too."""
+                   min_island_cells: int = 100) -> tuple[NDArray[np.float64], int, int]:
+    """Drop outliers and islands, fill small holes; returns (data, cells dropped, cells filled).
+
+    Outliers: cells farther than 4 cells from their 5×5 median or 8 cells from their
+    11×11 median (a slope of about 40°). Islands: patches of fewer than
+    ``min_island_cells`` valid cells (mismatches at the edge of a pair's overlap).
+    """
     out = data.copy()
-    med = _nan_median_filter(out, 5)
-    limit = outlier if outlier is not None else 4.0 * cell
-    bad = np.isfinite(out) & (np.abs(out - med) > limit)
-    out[bad] = np.nan
+    bad = np.zeros(out.shape, dtype=bool)
+    for size, limit in ((5, 4.0 * cell), (11, 8.0 * cell)):
+        med = _nan_median_filter(out, size)
+        worse = np.isfinite(out) & (np.abs(out - med) > limit)
+        out[worse] = np.nan
+        bad |= worse
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(np.isfinite(out).astype(np.uint8), connectivity=8)
+    island = (stats[:, cv2.CC_STAT_AREA] < min_island_cells)
+    island[0] = False                                   # label 0: the nodata cells
+    drop = island[labels] & np.isfinite(out)
+    out[drop] = np.nan
+    bad |= drop
     holes = ~np.isfinite(out)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(holes.astype(np.uint8), connectivity=4)
     small = np.zeros(n, dtype=bool)
@@ -152,17 +194,7 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
         x, y, bw, bh, area = stats[k]
         small[k] = area <= max_hole_cells and x > 0 and y > 0 and x + bw < w and y + bh < h
     fill = small[labels] & holes
-    todo = fill.copy()
-    kernel = np.ones((3, 3), np.float32)
-    while todo.any():
-        valid = np.isfinite(out)
-        total = cv2.filter2D(np.where(valid, out, 0.0), -1, kernel, borderType=cv2.BORDER_CONSTANT)
-        count = cv2.filter2D(valid.astype(np.float64), -1, kernel, borderType=cv2.BORDER_CONSTANT)
-        ready = todo & (count > 0)
-        if not ready.any():
-            break
-        out[ready] = total[ready] / count[ready]      # grow inwards from the hole's rim
-        todo &= ~ready
+    _grow(out, fill)
     return out, int(bad.sum()), int(fill.sum())
 
 

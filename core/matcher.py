@@ -45,6 +45,7 @@ class MatchSettings:
     max_base_ratio: float = 1.0
     min_overlap: float = 0.3
     pairs_per_image: int = 4
+    min_region: int = 400     # matched regions smaller than this (pixels) are dropped
 
 
 def ground_points(camera: Camera, pose: Pose, z: float, step: int = 16) -> NDArray[np.float64]:
@@ -196,6 +197,13 @@ def match_pair(gray_l: NDArray[np.uint8], gray_r: NDArray[np.uint8], rect: Recti
     rc = np.clip(np.rint(cols), 0, w - 1).astype(np.intp)
     keep &= (cv2.erode(mr, np.ones((bs, bs), np.uint8)) > 0)[np.arange(h)[:, None], rc] & (cols >= 0)
     disp[~keep] = np.nan
+    # Islands apart from the main matched area are mismatches where the true match lies outside
+    # the other photo (typically at the corners of a pair's overlap).
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(np.isfinite(disp).astype(np.uint8), connectivity=8)
+    if n > 2:
+        area = stats[1:, cv2.CC_STAT_AREA]
+        small = np.r_[False, area < max(settings.min_region, 0.02 * area.max())]
+        disp[small[labels]] = np.nan
     return disp
 
 

@@ -74,9 +74,16 @@ def forward_map(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: WaterSurf
     rays = backproject(camera, pose, pix)
     hits = dsm.intersect(pose.centre[None], rays)
     target = pix.copy()
-    under = hits.hit & (surface.signed_height(np.nan_to_num(hits.points)) < 0.0)
-    counts = {"grid": int(pix.shape[0]), "submerged": int(under.sum()), "dry": int((hits.hit & ~under).sum()),
-              "no_dsm": int((hits.status != HIT).sum())}
+    dry = hits.hit & (surface.signed_height(np.nan_to_num(hits.points)) >= 0.0)
+    if mode == "paper":
+        # Eq. 12 needs the point's depth: only rays that reach the DSM under the water move.
+        under = hits.hit & ~dry
+    else:
+        # The ray enters the water unless it met land first; a ray that misses the (too shallow)
+        # DSM may still reach it once refracted, so it is refracted too.
+        t_surface, _ = surface.intersect(pose.centre[None], rays)
+        under = ~dry & np.isfinite(t_surface) & (t_surface > 0)
+    counts = {"grid": int(pix.shape[0]), "dry": int(dry.sum())}
     idx = np.flatnonzero(under)
     if idx.size:
         if mode == "paper":
@@ -85,6 +92,9 @@ def forward_map(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: WaterSurf
             new, ok = _snell_targets(camera, pose, dsm, surface, n, rays[idx])
             target[idx[ok]] = new[ok]
             counts["refracted_miss"] = int((~ok).sum())
+            idx = idx[ok]
+    counts["submerged"] = int(idx.size)
+    counts["no_dsm"] = counts["grid"] - counts["dry"] - counts["submerged"]   # pixels left as they are
     moved = np.zeros(pix.shape[0], dtype=bool)
     moved[idx] = True
     return WarpGrid(xs, ys, target.reshape(gy.shape + (2,)), moved.reshape(gy.shape), counts)

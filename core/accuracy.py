@@ -1,0 +1,47 @@
+"""Accuracy of a DSM against a reference surface (METHOD §7): RMSE and ME, metres and GSD."""
+from __future__ import annotations
+
+import numpy as np
+
+from .raster import Raster
+
+
+def compare_surfaces(dsm: Raster, reference: Raster, water_level: float, min_depth: float = 0.5,
+                     gsd: float | None = None) -> dict:
+    """Errors of ``dsm`` (at its cell centres) against ``reference`` (bilinear), split into seabed and land.
+
+    Seabed: reference deeper than ``min_depth`` below ``water_level``; land: reference above the water.
+    Error = DSM − reference (negative: the DSM is too deep).
+    """
+    gx, gy = np.meshgrid(dsm.x_centres(), dsm.y_centres())
+    ref = reference.sample(gx, gy)
+    err = dsm.data - ref
+    out: dict = {}
+    for name, sel in (("seabed", ref < water_level - min_depth), ("land", ref > water_level)):
+        known = sel & np.isfinite(ref)
+        e = err[known & np.isfinite(err)]
+        row = {"cells": int(e.size), "coverage": float(e.size / max(1, int(known.sum())))}
+        if e.size:
+            row.update(rmse=float(np.sqrt(np.mean(e**2))), me=float(np.mean(e)),
+                       p95_abs=float(np.percentile(np.abs(e), 95)))
+            if gsd:
+                row.update(rmse_gsd=row["rmse"] / gsd, me_gsd=row["me"] / gsd)
+            if name == "seabed":
+                depth_true = water_level - ref[known & np.isfinite(err)]
+                depth_dsm = water_level - dsm.data[known & np.isfinite(err)]
+                row["depth_ratio"] = float(np.median(depth_dsm / depth_true))
+        out[name] = row
+    return out
+
+
+def surface_change(new: Raster, old: Raster, water_level: float) -> dict:
+    """Change of the submerged DSM between two iterations (new − old, at ``new``'s cells)."""
+    gx, gy = np.meshgrid(new.x_centres(), new.y_centres())
+    prev = old.sample(gx, gy)
+    both = np.isfinite(prev) & np.isfinite(new.data)
+    sub = both & ((new.data < water_level) | (prev < water_level))
+    d = (new.data - prev)[sub]
+    if not d.size:
+        return {"cells": 0, "mean": None, "mean_abs": None, "rms": None}
+    return {"cells": int(d.size), "mean": float(np.mean(d)), "mean_abs": float(np.mean(np.abs(d))),
+            "rms": float(np.sqrt(np.mean(d**2)))}
