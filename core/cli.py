@@ -167,7 +167,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
             examples:
               bathywarp simulate block --ior 1.34 --also-dry
               bathywarp simulate small --format 480x360 --strips 2 --photos-per-strip 4 --samples 8
-              bathywarp simulate high --height 100 --water-level 2.5 --distortion -0.05,0.01,0,0"""))
+              bathywarp simulate high --height 100 --water-level 2.5 --distortion=-0.05,0.01,0,0"""))
     p.add_argument("out", metavar="OUT", help="output folder (created)")
     g = p.add_argument_group("flight")
     g.add_argument("--height", type=float, default=60.0, metavar="M", help="flying height above the water (default 60)")

@@ -20,7 +20,8 @@ from .block import Block
 from .camera import backproject
 from .errors import InputError, SettingsError
 from .intersect import intersect_lines
-from .matcher import MatchSettings, Pair, ground_points, match_pair, rectify, select_pairs, triangulate_disparity
+from .matcher import (MatchSettings, Pair, ground_points, match_pair, rectify, rectifying_rotation,
+                      select_pairs, triangulate_disparity)
 from .photos import read_gray
 from .progress import CancelCheck, Progress, check_cancel
 from .raster import Raster
@@ -122,18 +123,28 @@ def _group_median(idx: NDArray[np.int64], z: NDArray) -> tuple[NDArray[np.int64]
     return idx[starts], (0.5 * (z[lo] + z[hi])).astype(np.float32)
 
 
-def _nan_median_filter(data: NDArray[np.float64], size: int) -> NDArray[np.float64]:
-    """Median over a size×size window ignoring NaN (via a stack of shifted copies)."""
-    r = size // 2
-    padded = np.pad(data, r, constant_values=np.nan)
-    h, w = data.shape
-    stack = np.stack([padded[dy:dy + h, dx:dx + w] for dy in range(size) for dx in range(size)])
-    with np.errstate(all="ignore"):
-        import warnings
+def _local_median(data: NDArray[np.float64], scale: int) -> NDArray[np.float64]:
+    """A 5×5 median at ``scale``× coarser resolution (window ≈ 5·scale cells), NaN-tolerant.
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            return np.nanmedian(stack, axis=0)
+    NaN cells are first given the mean of their valid 5×5 neighbours so they do not
+    pull the median; the result is brought back to full resolution bilinearly.
+    """
+    valid = np.isfinite(data)
+    if not valid.any():
+        return data.copy()
+    base = float(np.median(data[valid]))
+    x = np.where(valid, data - base, 0.0)
+    w = cv2.boxFilter(valid.astype(np.float64), -1, (5, 5), normalize=False)
+    m = cv2.boxFilter(x, -1, (5, 5), normalize=False)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        filled = np.where(valid, x, np.where(w > 0, m / w, 0.0)).astype(np.float32)
+    h, wd = data.shape
+    if scale > 1:
+        small = cv2.resize(filled, (max(1, wd // scale), max(1, h // scale)), interpolation=cv2.INTER_AREA)
+        med = cv2.resize(cv2.medianBlur(small, 5), (wd, h), interpolation=cv2.INTER_LINEAR)
+    else:
+        med = cv2.medianBlur(filled, 5)
+    return med.astype(np.float64) + base
 
 
 def _grow(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int | None = None) -> None:
@@ -169,14 +180,14 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
                    min_island_cells: int = 100) -> tuple[NDArray[np.float64], int, int]:
     """Drop outliers and islands, fill small holes; returns (data, cells dropped, cells filled).
 
-    Outliers: cells farther than 4 cells from their 5×5 median or 8 cells from their
-    11×11 median (a slope of about 40°). Islands: patches of fewer than
+    Outliers: cells farther than 4 cells from their 5×5 median or 8 cells from the
+    median of about 10×10 cells around them (a slope of about 40°). Islands: patches of fewer than
     ``min_island_cells`` valid cells (mismatches at the edge of a pair's overlap).
     """
     out = data.copy()
     bad = np.zeros(out.shape, dtype=bool)
-    for size, limit in ((5, 4.0 * cell), (11, 8.0 * cell)):
-        med = _nan_median_filter(out, size)
+    for scale, limit in ((1, 4.0 * cell), (2, 8.0 * cell)):
+        med = _local_median(out, scale)
         worse = np.isfinite(out) & (np.abs(out - med) > limit)
         out[worse] = np.nan
         bad |= worse
@@ -237,10 +248,10 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
 
     def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
         il, ir = block.images[pair.left], block.images[pair.right]
-        rect = rectify(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose)
+        depth = _rect_depth_range(block, pair, search)
+        rect = rectify(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose, depth)
         if min(rect.size) < 16:
             return np.zeros(0, np.int64), np.zeros(0, np.float32), 0
-        depth = _rect_depth_range(block, pair, rect, search)
         disp = match_pair(gray(pair.left), gray(pair.right), rect, depth, settings)
         pts = triangulate_disparity(rect, disp, surface, ior)
         pts = pts[(pts[:, 2] >= search[0]) & (pts[:, 2] <= search[1])]
@@ -274,14 +285,15 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
     return DsmResult(grid.with_data(data), len(pairs), n_points, time.perf_counter() - t0, notes)
 
 
-def _rect_depth_range(block: Block, pair: Pair, rect, search: tuple[float, float]) -> tuple[float, float]:
+def _rect_depth_range(block: Block, pair: Pair, search: tuple[float, float]) -> tuple[float, float]:
     """Rectified depths of the left photo's view of the planes at the search heights."""
     im = block.images[pair.left]
     cam = block.camera_of(im)
+    rot = rectifying_rotation(im.pose, block.images[pair.right].pose)
     depths = []
     for z in search:
         pts = ground_points(cam, im.pose, z, step=32)
-        depths.append((pts - rect.centres[0]) @ rect.rotation[:, 2])
+        depths.append((pts - im.pose.centre) @ rot[:, 2])
     d = np.concatenate(depths)
     d = d[d > 0]
     return float(d.min()) * 0.97, float(d.max()) * 1.03

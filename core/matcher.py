@@ -44,7 +44,7 @@ class MatchSettings:
     min_base_ratio: float = 0.08
     max_base_ratio: float = 1.0
     min_overlap: float = 0.3
-    pairs_per_image: int = 4
+    views_per_point: int = 3   # pairs wanted over each part of the ground
     min_region: int = 400     # matched regions smaller than this (pixels) are dropped
 
 
@@ -59,9 +59,22 @@ def ground_points(camera: Camera, pose: Pose, z: float, step: int = 16) -> NDArr
 
 
 def select_pairs(block: Block, z_ground: float, settings: MatchSettings = MatchSettings()) -> list[Pair]:
-    """Pairs with useful baselines and overlap; each photo in up to ``pairs_per_image`` pairs."""
+    """Pairs chosen greedily to see every part of the ground by ``views_per_point`` pairs.
+
+    Candidates need a baseline/distance ratio in [min, max] and an overlap of at least
+    ``min_overlap``. Ground samples on the plane Z = ``z_ground`` are counted as covered
+    by a pair when both photos see them; each pick maximises the samples it adds below
+    the target, weighted by the pair's precision (wider baselines triangulate better).
+    """
     ims = block.images
-    foot = [ground_points(block.camera_of(im), im.pose, z_ground) for im in ims]
+    foot = [ground_points(block.camera_of(im), im.pose, z_ground, step=24) for im in ims]
+    samples = np.concatenate(foot)
+    seen = np.zeros((len(ims), len(samples)), dtype=bool)
+    for k, im in enumerate(ims):
+        cam = block.camera_of(im)
+        px = project(cam, im.pose, samples)
+        seen[k] = np.all(np.isfinite(px), axis=1) & (px[:, 0] >= 0) & (px[:, 0] <= cam.width) \
+            & (px[:, 1] >= 0) & (px[:, 1] <= cam.height)
     cand: list[Pair] = []
     for i in range(len(ims)):
         for j in range(i + 1, len(ims)):
@@ -69,22 +82,24 @@ def select_pairs(block: Block, z_ground: float, settings: MatchSettings = MatchS
             ratio = float(np.linalg.norm(ims[i].pose.centre - ims[j].pose.centre) / max(dist, 1e-9))
             if not settings.min_base_ratio <= ratio <= settings.max_base_ratio:
                 continue
-            cam_j = block.camera_of(ims[j])
-            px = project(cam_j, ims[j].pose, foot[i])
-            inside = np.all(np.isfinite(px), axis=1) & (px[:, 0] >= 0) & (px[:, 0] <= cam_j.width) \
-                & (px[:, 1] >= 0) & (px[:, 1] <= cam_j.height)
-            overlap = float(inside.mean())
+            both = seen[i] & seen[j]
+            overlap = float(both.sum() / max(1, seen[i].sum()))
             if overlap >= settings.min_overlap:
                 cand.append(Pair(i, j, ratio, overlap))
-    # Prefer wide baselines (precision ~ 1/ratio) with enough overlap.
-    cand.sort(key=lambda p: -(p.overlap * min(p.base_ratio, 0.7)))
-    uses = np.zeros(len(ims), dtype=int)
-    chosen = []
-    for p in cand:
-        if uses[p.left] < settings.pairs_per_image or uses[p.right] < settings.pairs_per_image:
-            chosen.append(p)
-            uses[p.left] += 1
-            uses[p.right] += 1
+    masks = [seen[p.left] & seen[p.right] for p in cand]
+    weight = [min(p.base_ratio, 0.6) / 0.6 for p in cand]
+    count = np.zeros(len(samples), dtype=int)
+    chosen: list[Pair] = []
+    left = set(range(len(cand)))
+    while left:
+        need = count < settings.views_per_point
+        gains = {k: weight[k] * int(np.sum(masks[k] & need)) for k in left}
+        best = max(gains, key=lambda k: (gains[k], -k))
+        if gains[best] < 0.02 * len(samples) / max(1, len(ims)):
+            break
+        chosen.append(cand[best])
+        count += masks[best]
+        left.discard(best)
     return chosen
 
 
@@ -119,29 +134,46 @@ def _border(camera: Camera, n: int = 48) -> NDArray[np.float64]:
                            np.column_stack([z, t * h]), np.column_stack([z + w, t * h])])
 
 
-def rectify(cam_l: Camera, pose_l: Pose, cam_r: Camera, pose_r: Pose) -> Rectification:
-    """Common rectification of two photos (the right photo lies along +x of the rectified frame)."""
+def rectifying_rotation(pose_l: Pose, pose_r: Pose) -> NDArray[np.float64]:
+    """World-from-rectified rotation: x along the baseline, z the mean viewing direction."""
     ex = pose_r.centre - pose_l.centre
     ex = ex / np.linalg.norm(ex)
     a = pose_l.rotation[:, 2] + pose_r.rotation[:, 2]
     ez = a - (a @ ex) * ex
     ez = ez / np.linalg.norm(ez)
-    ey = np.cross(ez, ex)
-    rot = np.column_stack([ex, ey, ez])
+    return np.column_stack([ex, np.cross(ez, ex), ez])
+
+
+def rectify(cam_l: Camera, pose_l: Pose, cam_r: Camera, pose_r: Pose,
+            depth_range: tuple[float, float]) -> Rectification:
+    """Common rectification of two photos (the right photo lies along +x of the rectified frame).
+
+    The right photo's column offset makes the disparity zero at the middle of
+    ``depth_range`` (rectified depths), and both images are cropped to the columns
+    the two photos share plus half the disparity search on each side: SGM loses
+    as many columns as its search is wide, so the search is centred on zero.
+    """
+    rot = rectifying_rotation(pose_l, pose_r)
     focal = float(0.5 * (np.mean(cam_l.focal) + np.mean(cam_r.focal)))
+    base = float(np.linalg.norm(pose_r.centre - pose_l.centre))
     boxes = []
     for cam, pose in ((cam_l, pose_l), (cam_r, pose_r)):
         d = backproject(cam, pose, _border(cam)) @ rot
         ahead = d[:, 2] > 1e-6
         uv = focal * d[ahead, :2] / d[ahead, 2:3]
         boxes.append((uv[:, 0].min(), uv[:, 0].max(), uv[:, 1].min(), uv[:, 1].max()))
-    v_lo = max(boxes[0][2], boxes[1][2])
-    v_hi = min(boxes[0][3], boxes[1][3])
-    limit_w = MAX_RECT_SCALE * max(cam_l.width, cam_l.height)
-    widths = [min(b[1] - b[0], limit_w) for b in boxes]
-    width = int(np.ceil(max(widths)))
-    height = int(np.ceil(min(max(v_hi - v_lo, 0.0), limit_w)))
-    cxs = tuple(float(-0.5 * (b[0] + b[1]) + width / 2.0) for b in boxes)
+    z_near, z_far = min(depth_range), max(depth_range)
+    z_mid = 2.0 / (1.0 / z_near + 1.0 / z_far)            # disparity is linear in 1/Z
+    shift = focal * base / z_mid                           # right column offset, relative to the left
+    half = 0.5 * focal * base * (1.0 / z_near - 1.0 / z_far) + 2.0
+    lo = max(boxes[0][0], boxes[1][0] + shift)             # shared columns in left-image coordinates
+    hi = min(boxes[0][1], boxes[1][1] + shift)
+    v_lo, v_hi = max(boxes[0][2], boxes[1][2]), min(boxes[0][3], boxes[1][3])
+    limit = MAX_RECT_SCALE * max(cam_l.width, cam_l.height, cam_r.width, cam_r.height)
+    width = int(np.ceil(min(max(hi - lo, 0.0) + 2 * half, limit)))
+    height = int(np.ceil(min(max(v_hi - v_lo, 0.0), limit)))
+    cx_l = float(-0.5 * (lo + hi) + width / 2.0)
+    cxs = (cx_l, cx_l + shift)
     cy = float(-0.5 * (v_lo + v_hi) + height / 2.0)
     maps = []
     cols, rows = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))

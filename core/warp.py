@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from .camera import Camera, Pose, backproject, project, to_opencv_pixels
 from .errors import SettingsError
-from .raycast import HIT, RaycastGrid
+from .raycast import RaycastGrid
 from .refraction import check_ior
 from .surface import WaterSurface
 

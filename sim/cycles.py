@@ -66,7 +66,8 @@ def _terrain_mesh(survey: Survey, cells: int) -> bpy.types.Mesh:
 
 def _seabed_material(gsd: float, seed: int) -> bpy.types.Material:
     mat = bpy.data.materials.new("bathywarp_sim_seabed")
-    mat.use_nodes = True
+    if bpy.app.version < (5, 0, 0):
+        mat.use_nodes = True
     nt = mat.node_tree
     nt.nodes.clear()
     coord = nt.nodes.new("ShaderNodeTexCoord")
@@ -112,7 +113,8 @@ def _seabed_material(gsd: float, seed: int) -> bpy.types.Material:
 
 def _water_material(ior: float) -> bpy.types.Material:
     mat = bpy.data.materials.new("bathywarp_sim_water")
-    mat.use_nodes = True
+    if bpy.app.version < (5, 0, 0):
+        mat.use_nodes = True
     nt = mat.node_tree
     nt.nodes.clear()
     bsdf = nt.nodes.new("ShaderNodeBsdfRefraction")
@@ -236,7 +238,8 @@ def render_survey(survey: Survey, folder: str, water: bool, settings: RenderSett
         scene.render.image_settings.color_depth = "8"
         world = bpy.data.worlds.new("bathywarp_sim_world")
         created.append(world)
-        world.use_nodes = True
+        if bpy.app.version < (5, 0, 0):
+            world.use_nodes = True
         world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
         scene.world = world
 

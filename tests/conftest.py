@@ -10,7 +10,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if "test_addon" in item.nodeid:
+        if "test_addon" in item.nodeid or "test_sim_" in item.nodeid:
             item.add_marker(pytest.mark.bpy)
 
 
@@ -25,3 +25,21 @@ def run_cli(capsys):
         return code, out.out, out.err
 
     return _run
+
+
+SMALL_BLOCK = ["--format", "480x360", "--strips", "2", "--photos-per-strip", "4", "--samples", "8",
+               "--also-dry", "--seed", "3"]
+
+
+@pytest.fixture(scope="session")
+def sim_block(tmp_path_factory):
+    """A small rendered block (8 photos through water, 8 without), made once per test session.
+
+    Set BATHYWARP_TEST_BLOCK to a folder to keep it between sessions.
+    """
+    from bathywarp.core.cli import main
+
+    keep = os.environ.get("BATHYWARP_TEST_BLOCK")
+    out = keep or str(tmp_path_factory.mktemp("block") / "sim")
+    assert main(["simulate", out, *SMALL_BLOCK, "--json"]) == 0
+    return out

@@ -1,0 +1,40 @@
+"""Sub-pixel displacement between two images of the same scene, by patch phase correlation.
+
+Used to check the warp against renders without water (the fixed point of METHOD §4)
+and the simulator's cameras against the core's projection.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+
+def patch_offsets(reference: NDArray, moving: NDArray, points: ArrayLike, points_moving: ArrayLike | None = None,
+                  size: int = 31, min_response: float = 0.2) -> NDArray[np.float64]:
+    """Offsets (N, 2) of ``moving`` against ``reference`` around COLMAP pixel ``points``.
+
+    The patch of ``moving`` is taken at ``points_moving`` (default: the same pixels).
+    A patch touching black (no data) or with a weak correlation peak gives NaN.
+    """
+    a = _gray32(reference)
+    b = _gray32(moving)
+    pa = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    pb = pa if points_moving is None else np.asarray(points_moving, dtype=np.float64).reshape(-1, 2)
+    win = cv2.createHanningWindow((size, size), cv2.CV_32F)
+    out = np.full((len(pa), 2), np.nan)
+    for k, (p, q) in enumerate(zip(pa, pb)):
+        pr = cv2.getRectSubPix(a, (size, size), (float(p[0] - 0.5), float(p[1] - 0.5)))
+        pm = cv2.getRectSubPix(b, (size, size), (float(q[0] - 0.5), float(q[1] - 0.5)))
+        if pr.min() <= 0 or pm.min() <= 0 or pr.std() < 1e-3:
+            continue
+        (dx, dy), resp = cv2.phaseCorrelate(pr, pm, win)
+        if resp >= min_response:
+            out[k] = (dx, dy)
+    return out
+
+
+def _gray32(image: NDArray) -> NDArray[np.float32]:
+    if image.ndim == 3:
+        image = cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2GRAY)
+    return image.astype(np.float32)
