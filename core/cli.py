@@ -302,7 +302,7 @@ def _add_warp(sub: argparse._SubParsersAction) -> None:
     _add_block_flags(p)
     _add_water(p)
     p.add_argument("--mode", choices=("paper", "snell"), default="snell", help="warp model (default snell)")
-    p.add_argument("--step", type=float, default=16.0, metavar="PX", help="grid step in pixels (default 16)")
+    p.add_argument("--step", type=int, default=16, metavar="PX", help="grid step in whole pixels (default 16)")
     p.add_argument("--jpeg-quality", type=int, default=95, metavar="Q", help="quality of warped JPEGs (default 95)")
     p.add_argument("--threads", type=int, metavar="N", help="photos warped at once (default: up to 4)")
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the warped photos (created)")
@@ -418,7 +418,7 @@ def _add_correct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--iterations", type=int, default=4, metavar="K", help="most iterations (default 4)")
     p.add_argument("--tolerance", type=float, metavar="M",
                    help="stop when the submerged DSM's mean absolute change is below M metres (default: the GSD)")
-    p.add_argument("--step", type=float, default=16.0, metavar="PX", help="warp grid step in pixels (default 16)")
+    p.add_argument("--step", type=int, default=16, metavar="PX", help="warp grid step in whole pixels (default 16)")
     p.add_argument("--dsm-source", choices=("embedded", "external"), default="embedded",
                    help="who builds each iteration's DSM (default embedded)")
     p.add_argument("--resume-with", metavar="DSM", help="the external DSM of the iteration the run waits for")

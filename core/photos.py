@@ -17,8 +17,13 @@ def read_photo(path: str, camera: Camera | None = None) -> NDArray:
     """The photo as stored (8- or 16-bit, grey or BGR[A]); checked against ``camera``'s size."""
     if not os.path.isfile(path):
         raise InputError(path, "photo does not exist")
-    data = np.fromfile(path, dtype=np.uint8)
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    return decode_photo(np.fromfile(path, dtype=np.uint8), path, camera)
+
+
+def decode_photo(data: bytes | NDArray[np.uint8], path: str, camera: Camera | None = None) -> NDArray:
+    """Decode a photo's file contents (``path`` names it in errors); checked against ``camera``."""
+    buf = np.frombuffer(data, dtype=np.uint8) if isinstance(data, bytes) else data
+    image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
     if image is None:
         raise InputError(path, "photo cannot be decoded (not an image, or truncated)")
     if camera is not None:

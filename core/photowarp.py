@@ -23,7 +23,7 @@ from .atomic import atomic_path
 from .block import Block, BlockImage
 from .errors import InputError
 from .jpeg_meta import metadata_segments, with_metadata
-from .photos import read_photo
+from .photos import decode_photo
 from .progress import CancelCheck, Progress, check_cancel
 from .raycast import RaycastGrid
 from .surface import WaterSurface
@@ -33,7 +33,7 @@ from .warp import forward_map, invert_map, warp_image
 @dataclass(frozen=True)
 class WarpSettings:
     mode: str = "snell"
-    step: float = 16.0
+    step: int = 16
     jpeg_quality: int = 95
 
 
@@ -47,6 +47,13 @@ def _encode(image: np.ndarray, ext: str, quality: int) -> bytes:
     return buf.tobytes()
 
 
+def _read_bytes(path: str) -> bytes:
+    if not os.path.isfile(path):
+        raise InputError(path, "photo does not exist")
+    with open(path, "rb") as fh:
+        return fh.read()
+
+
 def warp_photo(block: Block, image: BlockImage, dsm: RaycastGrid, surface: WaterSurface, ior: float,
                out_path: str, settings: WarpSettings = WarpSettings()) -> dict:
     """Warp one photo into ``out_path``; returns its statistics."""
@@ -54,27 +61,31 @@ def warp_photo(block: Block, image: BlockImage, dsm: RaycastGrid, surface: Water
     camera = block.camera_of(image)
     if image.path is None:
         raise InputError(block.source, f"no photo file for image {image.name!r}")
-    fwd = forward_map(camera, image.pose, dsm, surface, ior, settings.mode, settings.step)
     ext = os.path.splitext(image.path)[1].lower()
-    stats: dict = {"photo": image.name, **fwd.counts}
-    if not fwd.moved.any():
-        read_photo(image.path, camera)             # still checks the photo is readable and sized right
-        with atomic_path(out_path, ext) as tmp:
-            shutil.copyfile(image.path, tmp)
-        stats.update(copied=True, max_shift_px=0.0, mean_shift_px=0.0, inverse_residual_px=0.0)
-    else:
-        raw = open(image.path, "rb").read()
-        pixels = read_photo(image.path, camera)
-        inv = invert_map(fwd)
-        warped = warp_image(pixels, inv)
-        data = _encode(warped, ext, settings.jpeg_quality)
-        if ext in (".jpg", ".jpeg"):
-            data = with_metadata(data, metadata_segments(raw))
-        with atomic_path(out_path, ext) as tmp, open(tmp, "wb") as fh:
-            fh.write(data)
-        shift = np.linalg.norm(fwd.displacement, axis=-1)[fwd.moved]
-        stats.update(copied=False, max_shift_px=float(shift.max()), mean_shift_px=float(shift.mean()),
-                     inverse_residual_px=float(np.max(inv.residual)))
+    with ThreadPoolExecutor(max_workers=1) as reader:
+        # Decode while the map is computed (OpenCV releases the GIL): the warp costs little more
+        # than reading and writing the photo.
+        raw = reader.submit(_read_bytes, image.path)
+        pixels = reader.submit(lambda: decode_photo(raw.result(), image.path, camera))
+        fwd = forward_map(camera, image.pose, dsm, surface, ior, settings.mode, settings.step)
+        stats: dict = {"photo": image.name, **fwd.counts}
+        if not fwd.moved.any():
+            pixels.result()                           # still checks the photo is readable and sized right
+            with atomic_path(out_path, ext) as tmp:
+                shutil.copyfile(image.path, tmp)
+            stats.update(copied=True, max_shift_px=0.0, mean_shift_px=0.0, inverse_residual_px=0.0)
+        else:
+            inv = invert_map(fwd)
+            warped = warp_image(pixels.result(), inv)
+            data = _encode(warped, ext, settings.jpeg_quality)
+            if ext in (".jpg", ".jpeg"):
+                data = with_metadata(data, metadata_segments(raw.result()))
+            with atomic_path(out_path, ext) as tmp, open(tmp, "wb") as fh:
+                fh.write(data)
+            shift = np.linalg.norm(fwd.displacement, axis=-1)[fwd.moved]
+            stats.update(copied=False, max_shift_px=float(shift.max()), mean_shift_px=float(shift.mean()),
+                         inverse_residual_px=float(np.percentile(inv.residual, 99)),
+                         inverse_folds=int(np.sum(inv.residual > 0.1)))
     stats["seconds"] = round(time.perf_counter() - t0, 3)
     return stats
 

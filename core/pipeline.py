@@ -63,7 +63,7 @@ class CorrectionSettings:
     mode: str = "snell"
     iterations: int = 4
     tolerance: float | None = None       # metres; default: the GSD
-    step: float = 16.0
+    step: int = 16
     cell: float | None = None
     z_range: tuple[float, float] | None = None
     dsm_source: str = "embedded"

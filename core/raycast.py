@@ -115,8 +115,10 @@ class RaycastGrid:
             t_out[sl], status[sl] = self._intersect_chunk(np.ascontiguousarray(o_all[sl]),
                                                           np.ascontiguousarray(d_all[sl]))
 
+        cpus = threads or os.cpu_count() or 1
+        chunk = max(1024, min(chunk, -(-n // cpus)))        # balanced over the threads
         starts = range(0, n, chunk)
-        workers = min(threads or os.cpu_count() or 1, len(starts))
+        workers = min(cpus, len(starts))
         if workers <= 1:
             for s in starts:
                 work(s)

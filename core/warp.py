@@ -52,17 +52,23 @@ class WarpGrid:
         return self.target - np.stack([gx, gy], axis=-1)
 
 
-def grid_axes(width: int, height: int, step: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Grid node coordinates every ``step`` pixels, always including both image edges."""
-    if not step > 0:
-        raise SettingsError(f"grid step {step} must be positive")
-    nx = max(2, int(np.ceil(width / step)) + 1)
-    ny = max(2, int(np.ceil(height / step)) + 1)
-    return np.linspace(0.0, float(width), nx), np.linspace(0.0, float(height), ny)
+def grid_axes(width: int, height: int, step: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Grid nodes every ``step`` pixels at ((m − ½)·step), from half a step outside one edge of
+    the image to at least half a step outside the other.
+
+    This is the sampling :func:`dense_map` interpolates with ``cv2.resize`` (exact
+    bilinear, no extrapolation at the image edges).
+    """
+    if int(step) != step or step < 2:
+        raise SettingsError(f"grid step {step} must be a whole number of pixels, at least 2")
+    step = int(step)
+    nx = int(np.ceil(width / step)) + 2
+    ny = int(np.ceil(height / step)) + 2
+    return (np.arange(nx) - 0.5) * step, (np.arange(ny) - 0.5) * step
 
 
 def forward_map(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: WaterSurface, ior: float,
-                mode: str = "snell", step: float = 16.0) -> WarpGrid:
+                mode: str = "snell", step: int = 16) -> WarpGrid:
     """Where every grid pixel of this photo moves (see the module docstring)."""
     if mode not in MODES:
         raise SettingsError(f"warp mode must be one of {', '.join(MODES)}, got {mode!r}")
@@ -145,10 +151,13 @@ class InverseGrid:
     residual: NDArray[np.float64]
 
 
-def invert_map(fwd: WarpGrid, iterations: int = 30, tol: float = 1e-4) -> InverseGrid:
+def invert_map(fwd: WarpGrid, iterations: int = 20, tol: float = 1e-3) -> InverseGrid:
     """Solve F(G(b)) = b on the grid by fixed-point iteration G ← b − D(G).
 
-    ``residual`` is |F(G(b)) − b| per node after the last iteration (the round-trip check).
+    Converges in a few iterations where the displacement field is smooth (its gradient
+    is far below one). Where it is not (a DSM edge inside the photo: moved next to
+    unmoved pixels) the inverse does not exist and those nodes stop at the last
+    iterate. ``residual`` is |F(G(b)) − b| per node (the round-trip check).
     """
     disp = fwd.displacement
     gx, gy = np.meshgrid(fwd.xs, fwd.ys)
@@ -156,30 +165,25 @@ def invert_map(fwd: WarpGrid, iterations: int = 30, tol: float = 1e-4) -> Invers
     g = b - disp
     for _ in range(iterations):
         new = b - _sample_grid(disp, fwd.xs, fwd.ys, g)
-        change = float(np.max(np.abs(new - g)))
+        change = np.abs(new - g).max(axis=-1)
         g = new
-        if change < tol:
+        if np.percentile(change, 99.9) < tol:
             break
     residual = np.linalg.norm(g + _sample_grid(disp, fwd.xs, fwd.ys, g) - b, axis=-1)
     return InverseGrid(fwd.xs, fwd.ys, g, residual)
 
 
-def remap_grid(inv: InverseGrid, width: int, height: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Dense cv2.remap maps (OpenCV pixel convention) from the inverse grid, bilinear between nodes."""
-    cx = np.arange(width) + 0.5      # COLMAP coordinates of the output pixel centres
-    cy = np.arange(height) + 0.5
-    fx = (cx - inv.xs[0]) / (inv.xs[1] - inv.xs[0])
-    fy = (cy - inv.ys[0]) / (inv.ys[1] - inv.ys[0])
+def dense_map(inv: InverseGrid, width: int, height: int) -> NDArray[np.float32]:
+    """The (height, width, 2) cv2.remap map (OpenCV pixel convention), bilinear between nodes."""
+    step = int(round(inv.xs[1] - inv.xs[0]))
     src = to_opencv_pixels(inv.source).astype(np.float32)
-    # Resample the coarse grid at the output pixels with cv2.remap itself (bilinear).
-    mx, my = np.meshgrid(fx.astype(np.float32), fy.astype(np.float32))
-    map_x = cv2.remap(src[..., 0], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    map_y = cv2.remap(src[..., 1], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return map_x, map_y
+    ny, nx = src.shape[:2]
+    full = cv2.resize(src, (nx * step, ny * step), interpolation=cv2.INTER_LINEAR)
+    return full[step:step + height, step:step + width]
 
 
 def warp_image(image: NDArray, inv: InverseGrid) -> NDArray:
     """Resample a photo bicubically by the inverse map; uncovered pixels are black."""
     h, w = image.shape[:2]
-    map_x, map_y = remap_grid(inv, w, h)
-    return cv2.remap(image, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.remap(image, dense_map(inv, w, h), None, cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=0)

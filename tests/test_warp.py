@@ -59,7 +59,7 @@ def test_land_and_missing_dsm_do_not_move():
     fwd = forward_map(CAM, pose, flat_seabed(2.0), WaterSurface.horizontal(0.0), 1.34, "snell", step=40)
     assert not fwd.moved.any() and np.allclose(fwd.displacement, 0.0)
     small = RaycastGrid(Raster(np.full((10, 10), -3.0), -2.5, 2.5, 0.5, 0.5))  # covers the centre only
-    fwd = forward_map(CAM, pose, small, WaterSurface.horizontal(0.0), 1.34, "snell", step=40)
+    fwd = forward_map(CAM, pose, small, WaterSurface.horizontal(0.0), 1.34, "snell", step=10)
     assert 0 < fwd.counts["submerged"] < fwd.counts["grid"] and fwd.counts["no_dsm"] > 0
 
 
@@ -71,7 +71,7 @@ def test_inverse_round_trip_and_image_warp():
     assert inv.residual.max() < 0.01
     # A bright dot at a known pixel lands where the forward map sends it.
     img = np.zeros((H, W), np.float32)
-    src = np.array([300.0, 220.0])  # COLMAP coordinates of the dot's centre
+    src = np.array([305.0, 225.0])  # COLMAP coordinates of the dot's centre (a grid node)
     yy, xx = np.mgrid[0:H, 0:W] + 0.5
     img += np.exp(-((xx - src[0]) ** 2 + (yy - src[1]) ** 2) / (2 * 2.0**2)).astype(np.float32)
     out = warp_image(img, inv)
