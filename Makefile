@@ -27,10 +27,19 @@ $(VENV2)/.installed: requirements-np2.txt pyproject.toml
 	$(BIN2)/python -m pip install -q --no-deps -e .
 	touch $@
 
+# The demo block: 15 photos of 800x600 rendered through water by Cycles (about 1-2 min on 2 cores).
+DEMO_BLOCK ?= --format 800x600 --strips 3 --photos-per-strip 5 --samples 12 --seed 7
+DEMO_FLAGS = --images $(DEMO_OUT)/block/photos --cameras $(DEMO_OUT)/block/colmap --water-level 0 --ior 1.34 \
+	--reference $(DEMO_OUT)/block/truth_dsm.tif
+
 demo: setup
 	$(BIN)/python -m bathywarp theory --focal-mm 4.3 --pixel-um 1.55 --format 4000x3000 --height 100 \
 	    --overlap 80 --apparent-depth 15 --ior 1.34 --png $(DEMO_OUT)/theory.png
-	@echo "demo map: $(DEMO_OUT)/theory.png"
+	$(BIN)/python -m bathywarp simulate $(DEMO_OUT)/block $(DEMO_BLOCK)
+	$(BIN)/python -m bathywarp correct $(DEMO_FLAGS) --mode snell --iterations 4 --out $(DEMO_OUT)/snell
+	$(BIN)/python -m bathywarp correct $(DEMO_FLAGS) --mode direct --dsm $(DEMO_OUT)/snell/iter_00/dsm.tif \
+	    --out $(DEMO_OUT)/direct
+	@echo "demo: planner map $(DEMO_OUT)/theory.png, block $(DEMO_OUT)/block, runs $(DEMO_OUT)/snell and $(DEMO_OUT)/direct"
 
 test: test-core test-addon test-np2
 
@@ -45,6 +54,8 @@ test-np2: setup-np2
 
 bench: setup
 	$(BIN)/python bench/raycast.py
+	$(BIN)/python bench/warp_speed.py
+	$(BIN)/python bench/accuracy.py
 
 build: setup
 	$(BIN)/python build.py

@@ -38,3 +38,31 @@ def _gray32(image: NDArray) -> NDArray[np.float32]:
     if image.ndim == 3:
         image = cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2GRAY)
     return image.astype(np.float32)
+
+
+def fixed_point_offsets(block, warped_dir: str, dry_dir: str, truth, water_level: float, spacing: int = 12,
+                        min_depth: float = 0.5, border: int = 24) -> NDArray[np.float64]:
+    """|offset| (px) between warped photos and photos without water, over submerged pixels.
+
+    ``block`` holds the cameras; photos of the same names are read from both folders.
+    ``truth`` is a :class:`~.raycast.RaycastGrid` of the true surface: a pixel counts as
+    submerged when its straight ray (the photo without water) meets the truth more than
+    ``min_depth`` below the water. Patches touching black (uncovered) pixels are skipped.
+    """
+    import os
+
+    from .camera import backproject
+
+    out = []
+    for im in block.images:
+        cam = block.camera_of(im)
+        ys, xs = np.mgrid[border:cam.height - border:spacing, border:cam.width - border:spacing]
+        pix = np.column_stack([xs.ravel() + 0.5, ys.ravel() + 0.5])
+        hits = truth.intersect(im.pose.centre[None], backproject(cam, im.pose, pix))
+        wet = hits.hit & (np.nan_to_num(hits.points[:, 2], nan=np.inf) < water_level - min_depth)
+        name = os.path.basename(im.path or im.name)
+        dry = cv2.imread(os.path.join(dry_dir, name), cv2.IMREAD_UNCHANGED)
+        warped = cv2.imread(os.path.join(warped_dir, name), cv2.IMREAD_UNCHANGED)
+        out.append(patch_offsets(dry, warped, pix[wet]))
+    offs = np.concatenate(out) if out else np.zeros((0, 2))
+    return np.linalg.norm(offs[np.isfinite(offs[:, 0])], axis=1)

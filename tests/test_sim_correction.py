@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from bathywarp.core.accuracy import compare_surfaces
-from bathywarp.core.camera import backproject, in_image, project
+from bathywarp.core.camera import in_image, project
 from bathywarp.core.dsm import build_dsm
 from bathywarp.core.errors import Cancelled
-from bathywarp.core.imagecompare import patch_offsets
+from bathywarp.core.imagecompare import fixed_point_offsets, patch_offsets
 from bathywarp.core.io_geotiff import read_geotiff
 from bathywarp.core.jpeg_meta import metadata_segments
 from bathywarp.core.loaders import load_cameras
@@ -39,18 +39,7 @@ def _fixed_point_offsets(sim_block, tmp, mode):
     grid = RaycastGrid(truth)
     out = os.path.join(tmp, mode)
     warp_block(b, grid, WaterSurface.horizontal(0.0), N, out, out + "_stats", WarpSettings(mode=mode, step=8))
-    offs = []
-    for im in b.images:
-        cam = b.camera_of(im)
-        ys, xs = np.mgrid[24:cam.height - 24:12, 24:cam.width - 24:12]
-        pix = np.column_stack([xs.ravel() + 0.5, ys.ravel() + 0.5])
-        hits = grid.intersect(im.pose.centre[None], backproject(cam, im.pose, pix))
-        wet = hits.hit & (hits.points[:, 2] < -0.5)          # submerged pixels of the photo without water
-        dry = cv2.imread(os.path.join(sim_block, "photos_dry", im.name))
-        warped = cv2.imread(os.path.join(out, im.name))
-        offs.append(patch_offsets(dry, warped, pix[wet]))
-    offs = np.concatenate(offs)
-    return np.linalg.norm(offs[np.isfinite(offs[:, 0])], axis=1)
+    return fixed_point_offsets(b, out, os.path.join(sim_block, "photos_dry"), grid, 0.0)
 
 
 def test_snell_warp_with_the_true_seabed_gives_the_photo_without_water(sim_block, tmp_path):

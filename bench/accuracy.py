@@ -1,0 +1,148 @@
+#!/usr/bin/env python3
+"""Accuracy of every correction against Cycles ground truth, on two blocks of different geometry.
+
+Renders (or reuses, in --work) two through-water blocks with `bathywarp simulate`
+(wet and dry photos), then on each:
+
+- matcher:   the embedded matcher on the dry photos (the matcher's own floor);
+- fixed point: wet photos warped with the true seabed vs the dry photos, median and
+             95th percentile displacement over submerged pixels (snell and paper);
+- the methods: uncorrected (DSM of the original photos), depth x 1.34, paper warp and
+             snell warp (each iteration), direct refracted matching,
+
+and prints RMSE and mean error (DSM - truth; positive = too shallow) of the seabed
+deeper than 0.5 m, in metres and in GSD, with the coverage. Results also go to
+WORK/accuracy.json. Nothing here is tuned to these blocks: they are the simulator's
+defaults with other heights, water levels, lenses and seeds.
+
+Usage: python bench/accuracy.py [--work DIR] [--quick] [--iterations K] [--blocks NAME ...]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+from bathywarp.core.accuracy import compare_surfaces
+from bathywarp.core.cli import main as cli
+from bathywarp.core.dsm import build_dsm
+from bathywarp.core.imagecompare import fixed_point_offsets
+from bathywarp.core.loaders import load_cameras, load_dsm
+from bathywarp.core.photowarp import WarpSettings, warp_block
+from bathywarp.core.pipeline import CorrectionSettings, run_correction
+from bathywarp.core.raycast import RaycastGrid
+from bathywarp.core.surface import WaterSurface
+
+BLOCKS = {
+    # A coastal drone block: 1" sensor, 60 m, sea level at 0.
+    "coast60": ["--height", "60", "--water-level", "0", "--format", "1000x750", "--strips", "3",
+                "--photos-per-strip", "6", "--seed", "11", "--max-depth", "6", "--land-height", "3"],
+    # A lake from higher up with another lens, the water 2.5 m above the datum, more attitude noise,
+    # lens distortion, different overlaps.
+    "lake100": ["--height", "100", "--water-level", "2.5", "--format", "960x720", "--focal-mm", "12.3",
+                "--sensor-mm", "17.3", "--strips", "3", "--photos-per-strip", "5", "--overlap", "75",
+                "--sidelap", "65", "--attitude-noise", "1.5", "--seed", "12", "--max-depth", "8",
+                "--land-height", "2", "--distortion=-0.03,0.004,0,0", "--ior", "1.338"],
+}
+QUICK = ["--format", "640x480"]
+
+
+def simulate(work: str, name: str, quick: bool, samples: int) -> str:
+    out = os.path.join(work, name + ("_quick" if quick else ""))
+    args = BLOCKS[name] + (QUICK if quick else []) + ["--samples", str(samples), "--also-dry"]
+    t = time.perf_counter()
+    if cli(["simulate", out, *args, "--json"]) != 0:
+        raise SystemExit(f"simulate {name} failed")
+    print(f"[{name}] block ready in {time.perf_counter() - t:.0f} s: {out}", flush=True)
+    return out
+
+
+def row(method: str, it: int | str, acc: dict) -> dict:
+    s = acc["seabed"]
+    return {"method": method, "iteration": it, "rmse_m": s.get("rmse"), "me_m": s.get("me"),
+            "rmse_gsd": s.get("rmse_gsd"), "me_gsd": s.get("me_gsd"), "coverage": s["coverage"],
+            "depth_ratio": s.get("depth_ratio"), "land_rmse_gsd": acc["land"].get("rmse_gsd")}
+
+
+def bench_block(block_dir: str, iterations: int) -> dict:
+    meta = json.load(open(os.path.join(block_dir, "survey.json")))
+    zw, n = meta["water_level"], meta["ior"]
+    truth = load_dsm(os.path.join(block_dir, "truth_dsm.tif"))
+    wet = load_cameras(os.path.join(block_dir, "colmap"), os.path.join(block_dir, "photos"))
+    dry = load_cameras(os.path.join(block_dir, "colmap"), os.path.join(block_dir, "photos_dry"))
+    gsd = wet.mean_gsd(zw)
+    res: dict = {"block": block_dir, "gsd": gsd, "water_level": zw, "ior": n, "rows": []}
+    t = time.perf_counter()
+    m = build_dsm(dry)
+    res["rows"].append(row("matcher, dry photos", "-", compare_surfaces(m.raster, truth, zw, gsd=gsd)))
+    res["matcher_seconds"] = round(time.perf_counter() - t, 1)
+    grid = RaycastGrid(truth)
+    fp = {}
+    for mode in ("snell", "paper"):
+        out = os.path.join(block_dir, "bench", f"fixed_point_{mode}")
+        warp_block(wet, grid, WaterSurface.horizontal(zw), n, out, out + "_stats", WarpSettings(mode, 8))
+        d = fixed_point_offsets(wet, out, os.path.join(block_dir, "photos_dry"), grid, zw)
+        fp[mode] = {"median_px": float(np.median(d)), "p95_px": float(np.percentile(d, 95)), "patches": int(d.size)}
+    res["fixed_point"] = fp
+    runs = os.path.join(block_dir, "bench")
+    timings = {}
+    t = time.perf_counter()
+    snell = run_correction(wet, os.path.join(runs, "snell"), CorrectionSettings(zw, n, "snell", iterations, 0.0),
+                           reference=truth)
+    timings["snell"] = round(time.perf_counter() - t, 1)
+    provisional = os.path.join(runs, "snell", "iter_00", "dsm.tif")
+    dsm0 = load_dsm(provisional)
+    res["rows"].append(row("uncorrected", 0, compare_surfaces(dsm0, truth, zw, gsd=gsd)))
+    scaled = dsm0.with_data(np.where(dsm0.data < zw, zw - 1.34 * (zw - dsm0.data), dsm0.data))
+    res["rows"].append(row("depth x 1.34", 0, compare_surfaces(scaled, truth, zw, gsd=gsd)))
+    for mode in ("paper", "direct"):
+        t = time.perf_counter()
+        rep = run_correction(wet, os.path.join(runs, mode), CorrectionSettings(zw, n, mode, iterations, 0.0),
+                             provisional_dsm=provisional, reference=truth)
+        timings[mode] = round(time.perf_counter() - t, 1)
+        if mode == "paper":
+            paper = rep
+        else:
+            res["rows"].append(row("direct (refracted matching)", 1, rep["iterations"][-1]["accuracy"]))
+    for name, rep in (("paper warp", paper), ("snell warp", snell)):
+        for it in rep["iterations"][1:]:
+            res["rows"].append(row(name, it["iteration"], it["accuracy"]))
+    res["seconds"] = timings
+    return res
+
+
+def print_block(res: dict) -> None:
+    print(f"\n{res['block']}: GSD {res['gsd']:.4f} m, water level {res['water_level']:g}, n = {res['ior']:.4f}")
+    fp = res["fixed_point"]
+    print(f"fixed point (wet photo warped with the true seabed vs dry photo, {fp['snell']['patches']} patches): "
+          f"snell median {fp['snell']['median_px']:.3f} px, p95 {fp['snell']['p95_px']:.3f} px; "
+          f"paper median {fp['paper']['median_px']:.3f} px, p95 {fp['paper']['p95_px']:.3f} px")
+    print(f"{'method':30s} {'iter':>4} {'RMSE m':>8} {'ME m':>8} {'RMSE GSD':>9} {'ME GSD':>7} {'cover':>6}")
+    for r in res["rows"]:
+        print(f"{r['method']:30s} {str(r['iteration']):>4} {r['rmse_m']:8.3f} {r['me_m']:+8.3f} "
+              f"{r['rmse_gsd']:9.2f} {r['me_gsd']:+7.2f} {100 * r['coverage']:5.1f}%")
+    print("run times (s): " + ", ".join(f"{k} {v}" for k, v in res["seconds"].items()))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", default="bench_out", help="folder for the blocks and runs (reused)")
+    ap.add_argument("--quick", action="store_true", help="640x480 photos: a few minutes instead of a quarter hour")
+    ap.add_argument("--iterations", type=int, default=4)
+    ap.add_argument("--samples", type=int, default=12, help="Cycles samples per pixel")
+    ap.add_argument("--blocks", nargs="+", default=list(BLOCKS), choices=list(BLOCKS))
+    args = ap.parse_args()
+    results = []
+    for name in args.blocks:
+        block = simulate(args.work, name, args.quick, args.samples)
+        results.append(bench_block(block, args.iterations))
+        print_block(results[-1])
+    with open(os.path.join(args.work, "accuracy.json"), "w", encoding="utf-8") as fh:
+        json.dump(results, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
