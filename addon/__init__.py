@@ -1,6 +1,7 @@
 """The Blender side of Bathywarp: a thin bpy layer over ``core``.
 
-``register()`` registers the add-on's classes and the ``bathywarp`` command line
+``register()`` registers the settings (``scene.bathywarp``), the operators
+(``bathywarp.*``), the sidebar panels, the water-plane handler and the ``bathywarp`` command line
 (``blender --command bathywarp VERB ...``), which runs the same
 :func:`bathywarp.core.cli.main` as ``python -m bathywarp``.
 """
@@ -20,12 +21,24 @@ def _run_cli(argv: list[str]) -> int:
 
 def register() -> None:
     global _cli_handle
+    from . import handlers, operators, panels, props
+
+    props.register()
+    operators.register()
+    panels.register()
+    handlers.register()
     if _cli_handle is None and hasattr(bpy.utils, "register_cli_command"):
         _cli_handle = bpy.utils.register_cli_command("bathywarp", _run_cli)
 
 
 def unregister() -> None:
     global _cli_handle
+    from . import handlers, operators, panels, props
+
     if _cli_handle is not None:
         bpy.utils.unregister_cli_command(_cli_handle)
         _cli_handle = None
+    handlers.unregister()
+    panels.unregister()
+    operators.unregister()
+    props.unregister()

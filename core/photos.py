@@ -47,3 +47,21 @@ def to_gray8(image: NDArray) -> NDArray[np.uint8]:
 
 def read_gray(path: str, camera: Camera | None = None) -> NDArray[np.uint8]:
     return to_gray8(read_photo(path, camera))
+
+
+def undistorted(camera: Camera, image: NDArray) -> tuple[Camera, NDArray]:
+    """The photo resampled to the distortion-free pinhole with the same focal and principal point.
+
+    For viewers that only know pinhole cameras (Blender's camera background images).
+    """
+    from .camera import to_opencv_pixels
+
+    fx, fy = camera.focal
+    cx, cy = camera.principal_point
+    pinhole = Camera("PINHOLE", camera.width, camera.height, np.array([fx, fy, cx, cy]))
+    if not camera.has_distortion:
+        return pinhole, image
+    u, v = np.meshgrid(np.arange(camera.width) + 0.5, np.arange(camera.height) + 0.5)
+    xy = np.column_stack([(u.ravel() - cx) / fx, (v.ravel() - cy) / fy, np.ones(u.size)])
+    src = to_opencv_pixels(camera.img_from_cam(xy)).astype(np.float32).reshape(camera.height, camera.width, 2)
+    return pinhole, cv2.remap(image, src, None, cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT)

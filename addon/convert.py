@@ -1,0 +1,408 @@
+"""The one place where Blender data and core data meet.
+
+Blender → core: the scene settings, the water plane's height, polylines.
+Core → Blender: camera objects, grid meshes of rasters, vertex colours, profile curves,
+iteration collections. No geometry is computed here beyond copying arrays.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import bpy
+import mathutils
+import numpy as np
+
+from ..core.block import Block
+from ..core.camera import Camera
+from ..core.meshgrid import auto_stride, raster_mesh
+from ..core.raster import Raster
+from ..core.viz import surface_colours
+
+CAMERAS_COLLECTION = "Bathywarp cameras"
+SECTION_COLLECTION = "Bathywarp cross section"
+COLOUR_ATTRIBUTE = "bathywarp_colour"
+_BLENDER_FROM_COLMAP = np.diag([1.0, -1.0, -1.0])
+
+#: Core objects the scene refers to (not storable in Blender properties): rasters by path, the block.
+_CACHE: dict[str, object] = {}
+_GUARD = {"water": False}
+
+
+def abspath(path: str) -> str:
+    return os.path.normpath(bpy.path.abspath(path)) if path else ""
+
+
+# ------------------------------------------------------------------------------------------ block
+def current_block(settings) -> Block | None:
+    return _CACHE.get("block")
+
+
+def load_block(settings) -> Block:
+    """Read the block the settings name (photos attached and checked)."""
+    from ..core.loaders import load_cameras
+
+    cams, photos = abspath(settings.cameras_path), abspath(settings.photos_dir)
+    block = load_cameras(cams, photos or None)
+    _CACHE["block"] = block
+    _CACHE["block_key"] = (cams, photos)
+    return block
+
+
+def block_origin(settings) -> np.ndarray:
+    return np.array(settings.origin, dtype=np.float64)
+
+
+def _collection(scene: bpy.types.Scene, name: str, parent: bpy.types.Collection | None = None) -> bpy.types.Collection:
+    coll = bpy.data.collections.get(name)
+    if coll is None:
+        coll = bpy.data.collections.new(name)
+    parent = parent or scene.collection
+    if coll.name not in parent.children:
+        parent.children.link(coll)
+    return coll
+
+
+def camera_to_blender(cam: Camera, data: bpy.types.Camera) -> None:
+    """Lens, sensor and shift so that Blender's pinhole equals the camera (without its distortion)."""
+    fx, fy = cam.focal
+    cx, cy = cam.principal_point
+    data.type = "PERSP"
+    data.sensor_fit = "HORIZONTAL"
+    data.sensor_width = 36.0
+    data.lens = fx / cam.width * 36.0
+    big = float(max(cam.width, cam.height))
+    data.shift_x = (cam.width / 2.0 - cx) / big
+    data.shift_y = (cy - cam.height / 2.0) / big
+
+
+def pose_matrix(pose) -> mathutils.Matrix:
+    m = np.eye(4)
+    m[:3, :3] = pose.rotation @ _BLENDER_FROM_COLMAP
+    m[:3, 3] = pose.centre
+    return mathutils.Matrix(m.tolist())
+
+
+def block_to_scene(scene: bpy.types.Scene, block: Block, backgrounds: dict[str, str]) -> bpy.types.Collection:
+    """Camera objects (one per photo) in their collection; each shows its photo as background."""
+    coll = _collection(scene, CAMERAS_COLLECTION)
+    for obj in list(coll.objects):
+        data = obj.data
+        bpy.data.objects.remove(obj)
+        if data is not None and data.users == 0:
+            bpy.data.cameras.remove(data)
+    first = None
+    for im in block.images:
+        cam = block.camera_of(im)
+        data = bpy.data.cameras.new(im.name)
+        camera_to_blender(cam, data)
+        clip = float(abs(im.pose.centre[2])) * 10.0 + 100.0
+        data.clip_start, data.clip_end = 0.1, clip
+        data.display_size = 0.02 * clip
+        path = backgrounds.get(im.name)
+        if path:
+            data.show_background_images = True
+            bg = data.background_images.new()
+            bg.image = bpy.data.images.load(path, check_existing=True)
+            bg.frame_method = "STRETCH"
+            bg.alpha = 1.0
+        obj = bpy.data.objects.new(im.name, data)
+        obj.matrix_world = pose_matrix(im.pose)
+        obj["bathywarp_image"] = im.name
+        coll.objects.link(obj)
+        first = first or (obj, cam)
+    if first is not None:
+        scene.camera = first[0]
+        scene.render.resolution_x, scene.render.resolution_y = first[1].width, first[1].height
+        scene.render.resolution_percentage = 100
+        fx, fy = first[1].focal
+        scene.render.pixel_aspect_x, scene.render.pixel_aspect_y = 1.0, float(fy / fx) if fy != fx else 1.0
+    return coll
+
+
+def block_summary(settings, block: Block) -> None:
+    settings.image_count = len(block.images)
+    settings.camera_count = len(block.cameras)
+    settings.gsd = block.mean_gsd(settings.water_level)
+    settings.origin = tuple(float(v) for v in block.origin)
+    settings.crs = block.crs or ""
+
+
+# ------------------------------------------------------------------------------------------ rasters
+def load_raster(path: str, origin: np.ndarray) -> Raster:
+    from ..core.loaders import load_dsm
+
+    key = f"raster:{path}:{os.path.getmtime(path) if os.path.exists(path) else 0}:{tuple(origin)}"
+    if key not in _CACHE:
+        _CACHE[key] = load_dsm(path, origin=origin)
+    return _CACHE[key]
+
+
+def raster_to_mesh(raster: Raster, name: str, collection: bpy.types.Collection, max_vertices: int,
+                   raster_path: str) -> bpy.types.Object:
+    """A grid mesh object of the raster (nodata removed, decimated to ``max_vertices``)."""
+    grid = raster_mesh(raster, auto_stride(raster, max_vertices))
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(len(grid.vertices))
+    mesh.vertices.foreach_set("co", grid.vertices.astype(np.float32).ravel())
+    mesh.loops.add(grid.quads.size)
+    mesh.loops.foreach_set("vertex_index", grid.quads.ravel())
+    mesh.polygons.add(len(grid.quads))
+    mesh.polygons.foreach_set("loop_start", (np.arange(len(grid.quads)) * 4).astype(np.int32))
+    mesh.update(calc_edges=True)
+    obj = bpy.data.objects.new(name, mesh)
+    obj["bathywarp_raster"] = raster_path
+    obj["bathywarp_stride"] = grid.stride
+    collection.objects.link(obj)
+    _colour_material(obj)
+    return obj
+
+
+def _colour_material(obj: bpy.types.Object) -> None:
+    """A material showing the colour attribute (for renders and Material Preview)."""
+    mat = bpy.data.materials.get("Bathywarp surface")
+    if mat is None:
+        mat = bpy.data.materials.new("Bathywarp surface")
+        if bpy.app.version < (5, 0, 0):
+            mat.use_nodes = True
+        nt = mat.node_tree
+        bsdf = next(n for n in nt.nodes if n.type == "BSDF_PRINCIPLED")
+        attr = nt.nodes.new("ShaderNodeAttribute")
+        attr.attribute_name = COLOUR_ATTRIBUTE
+        nt.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
+        bsdf.inputs["Roughness"].default_value = 0.8
+    obj.data.materials.append(mat)
+
+
+def vertex_heights(obj: bpy.types.Object) -> np.ndarray:
+    co = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3).astype(np.float64)
+
+
+def colour_object(obj: bpy.types.Object, mode: str, water_level: float, other: Raster | None = None) -> None:
+    """(Re)compute the object's colour attribute."""
+    v = vertex_heights(obj)
+    v = v @ np.asarray(obj.matrix_world)[:3, :3].T + np.asarray(obj.matrix_world)[:3, 3]
+    other_z = other.sample(v[:, 0], v[:, 1]) if other is not None else None
+    rgba = surface_colours(v[:, 2], mode, water_level, other_z)
+    mesh = obj.data
+    attr = mesh.color_attributes.get(COLOUR_ATTRIBUTE)
+    if attr is None:
+        attr = mesh.color_attributes.new(COLOUR_ATTRIBUTE, "FLOAT_COLOR", "POINT")
+    attr.data.foreach_set("color", rgba.astype(np.float32).ravel())
+    mesh.color_attributes.active_color = attr
+    mesh.update()
+
+
+def show_colours_in_viewports() -> None:
+    """Solid shading by attribute colour in every 3D viewport (nothing to do in background mode)."""
+    wm = bpy.context.window_manager
+    for window in getattr(wm, "windows", []):
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                for space in area.spaces:
+                    if space.type == "VIEW_3D" and space.shading.type == "SOLID":
+                        space.shading.color_type = "VERTEX"
+
+
+# ------------------------------------------------------------------------------------------ water
+def ensure_water_plane(scene: bpy.types.Scene, extent: tuple[float, float, float, float]) -> bpy.types.Object:
+    """The settings' water plane, created over ``extent`` when missing; its Z is the water level."""
+    s = scene.bathywarp
+    obj = s.water_object
+    if obj is None or obj.name not in bpy.data.objects:
+        xmin, xmax, ymin, ymax = extent
+        mesh = bpy.data.meshes.new("Water plane")
+        mesh.from_pydata([(xmin, ymin, 0.0), (xmax, ymin, 0.0), (xmax, ymax, 0.0), (xmin, ymax, 0.0)], [],
+                         [(0, 1, 2, 3)])
+        mesh.update()
+        obj = bpy.data.objects.new("Water plane", mesh)
+        scene.collection.objects.link(obj)
+        mat = bpy.data.materials.new("Bathywarp water")
+        mat.diffuse_color = (0.1, 0.35, 0.85, 0.35)
+        if hasattr(mat, "surface_render_method"):
+            mat.surface_render_method = "BLENDED"
+        if mat.node_tree is not None:
+            bsdf = next((n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED"), None)
+            if bsdf is not None:
+                bsdf.inputs["Base Color"].default_value = (0.1, 0.35, 0.85, 1.0)
+                bsdf.inputs["Alpha"].default_value = 0.35
+        obj.data.materials.append(mat)
+        obj.lock_rotation = (True, True, True)        # the plane stays horizontal: only its Z matters
+        s.water_object = obj
+    obj.location.z = s.water_level
+    return obj
+
+
+def water_level_of(scene: bpy.types.Scene) -> float:
+    """The water level the core gets: the plane's world Z when there is a plane, else the typed value."""
+    s = scene.bathywarp
+    if s.water_object is not None and s.water_object.name in bpy.data.objects:
+        return float(s.water_object.matrix_world.translation.z)
+    return float(s.water_level)
+
+
+def water_level_changed(scene: bpy.types.Scene, from_property: bool) -> None:
+    """Keep the typed level and the plane in step, and re-tint the submerged part."""
+    if _GUARD["water"]:
+        return
+    _GUARD["water"] = True
+    try:
+        s = scene.bathywarp
+        if from_property:
+            if s.water_object is not None and s.water_object.name in bpy.data.objects:
+                s.water_object.location.z = s.water_level
+        else:
+            z = water_level_of(scene)
+            if abs(z - s.water_level) < 1e-9:
+                return
+            s.water_level = z
+        recolour_iterations(scene)
+    finally:
+        _GUARD["water"] = False
+
+
+def refresh_ior(settings) -> None:
+    from ..core.presets import preset
+    from ..core.refraction import refractive_index
+
+    if settings.ior_source == "WATER":
+        settings.ior = refractive_index(settings.salinity, settings.temperature, settings.wavelength)
+    elif settings.ior_source == "PRESET" and settings.preset not in ("", "none"):
+        settings.ior = preset(settings.preset)["ior"]
+
+
+# ------------------------------------------------------------------------------------------ runs
+def correction_settings(scene: bpy.types.Scene):
+    from ..core.pipeline import CorrectionSettings
+
+    s = scene.bathywarp
+    return CorrectionSettings(water_level=water_level_of(scene), ior=float(s.ior), mode=s.mode,
+                              iterations=int(s.iterations), tolerance=float(s.tolerance) or None,
+                              step=int(s.step), dsm_source=s.dsm_source)
+
+
+def iteration_collection(scene: bpy.types.Scene, k: int) -> bpy.types.Collection:
+    return _collection(scene, f"Bathywarp iteration {k:02d}")
+
+
+def load_run(scene: bpy.types.Scene, report: dict, out_dir: str) -> None:
+    """One collection per finished iteration with its seabed mesh; the statistics into the list."""
+    s = scene.bathywarp
+    origin = block_origin(s)
+    s.iterations_done.clear()
+    for it in report["iterations"]:
+        k = int(it["iteration"])
+        path = os.path.join(out_dir, f"iter_{k:02d}", "dsm.tif")
+        coll = iteration_collection(scene, k)
+        for obj in list(coll.objects):
+            mesh = obj.data
+            bpy.data.objects.remove(obj)
+            if mesh is not None and mesh.users == 0:
+                bpy.data.meshes.remove(mesh)
+        raster = load_raster(path, origin)
+        obj = raster_to_mesh(raster, f"Seabed iteration {k:02d}", coll, s.max_vertices, path)
+        obj["bathywarp_iteration"] = k
+        item = s.iterations_done.add()
+        item.iteration = k
+        item.dsm_path = path
+        ch = it.get("change") or {}
+        item.mean_change = ch.get("mean") or 0.0
+        item.mean_abs_change = ch.get("mean_abs") or 0.0
+        item.rms_change = ch.get("rms") or 0.0
+        item.valid_share = it.get("valid_share", float(raster.valid.mean()))
+        acc = (it.get("accuracy") or {}).get("seabed") or {}
+        item.rmse = acc.get("rmse", -1.0)
+        item.me = acc.get("me", 0.0)
+    _CACHE["run"] = {"out": out_dir, "report": json.loads(json.dumps(report))}
+    last = len(s.iterations_done) - 1
+    s.shown_iteration = max(0, last)
+    show_iteration(scene, s.shown_iteration)
+    recolour_iterations(scene)
+    show_colours_in_viewports()
+
+
+def _iteration_objects(scene: bpy.types.Scene) -> dict[int, bpy.types.Object]:
+    out = {}
+    for obj in scene.objects:
+        if "bathywarp_iteration" in obj:
+            out[int(obj["bathywarp_iteration"])] = obj
+    return out
+
+
+def show_iteration(scene: bpy.types.Scene, k: int) -> None:
+    """Show iteration ``k``'s collection only."""
+    for j, obj in _iteration_objects(scene).items():
+        coll = iteration_collection(scene, j)
+        coll.hide_viewport = j != k
+        coll.hide_render = j != k
+
+
+def recolour_iterations(scene: bpy.types.Scene) -> None:
+    s = scene.bathywarp
+    zw = water_level_of(scene)
+    origin = block_origin(s)
+    objs = _iteration_objects(scene)
+    reference = None
+    if s.colour_mode == "difference" and s.reference_path and os.path.isfile(abspath(s.reference_path)):
+        reference = load_raster(abspath(s.reference_path), origin)
+    for k, obj in objs.items():
+        other = None
+        if s.colour_mode == "change" and (k - 1) in objs:
+            other = load_raster(objs[k - 1]["bathywarp_raster"], origin)
+        elif s.colour_mode == "difference":
+            other = reference
+        colour_object(obj, s.colour_mode, zw, other)
+    if s.dsm_object is not None and s.dsm_object.name in bpy.data.objects and "bathywarp_iteration" not in s.dsm_object:
+        colour_object(s.dsm_object, "height", zw)
+
+
+# ------------------------------------------------------------------------------------------ sections
+def polyline_of(obj: bpy.types.Object) -> np.ndarray:
+    """World XY of a curve's (evaluated) points or a mesh's vertices in order."""
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    ev = obj.evaluated_get(depsgraph)
+    mesh = ev.to_mesh()
+    try:
+        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+    finally:
+        ev.to_mesh_clear()
+    m = np.asarray(obj.matrix_world)
+    pts = co.reshape(-1, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    return pts[:, :2]
+
+
+def profile_to_curves(scene: bpy.types.Scene, profile, exaggeration: float) -> list[bpy.types.Object]:
+    """Each sampled surface as a poly curve standing on the polyline, heights exaggerated about the water."""
+    coll = _collection(scene, SECTION_COLLECTION)
+    for obj in list(coll.objects):
+        data = obj.data
+        bpy.data.objects.remove(obj)
+        if data is not None and data.users == 0:
+            bpy.data.curves.remove(data)
+    base = profile.water_level if profile.water_level is not None else 0.0
+    lines = dict(profile.heights)
+    if profile.water_level is not None:
+        lines["water level"] = np.full(len(profile.distance), profile.water_level)
+    out = []
+    for k, (name, z) in enumerate(lines.items()):
+        curve = bpy.data.curves.new(f"Section {name}", "CURVE")
+        curve.dimensions = "3D"
+        curve.bevel_depth = 0.0
+        ok = np.isfinite(z)
+        edges = np.flatnonzero(np.diff(np.r_[0, ok.astype(int), 0]))
+        for a, b in zip(edges[::2], edges[1::2]):
+            if b - a < 2:
+                continue
+            spline = curve.splines.new("POLY")
+            spline.points.add(b - a - 1)
+            zz = base + exaggeration * (z[a:b] - base)
+            co = np.column_stack([profile.xy[a:b], zz, np.ones(b - a)]).astype(np.float32)
+            spline.points.foreach_set("co", co.ravel())
+        obj = bpy.data.objects.new(f"Section {name}", curve)
+        obj["bathywarp_section"] = name
+        coll.objects.link(obj)
+        out.append(obj)
+    return out

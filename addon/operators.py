@@ -1,0 +1,467 @@
+"""Operators (``bathywarp.*``): every action of the panel, usable from scripts in background mode.
+
+Each operator checks its input, calls the core through :mod:`.convert`, and reports
+problems with ``self.report`` (the message names the file and the problem); the scene
+is left as it was when an operator fails.
+"""
+
+import os
+
+import bpy
+import numpy as np
+from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
+
+from ..core.errors import BathywarpError, Cancelled
+from . import convert
+from .jobs import CURRENT, Job
+
+
+def _fail(op: bpy.types.Operator, exc: BaseException) -> set[str]:
+    op.report({"ERROR"}, str(exc) if isinstance(exc, BathywarpError) else f"{type(exc).__name__}: {exc}")
+    return {"CANCELLED"}
+
+
+class BATHYWARP_OT_import_cameras(bpy.types.Operator):
+    """Import the cameras (COLMAP model or Metashape XML) and photos as camera objects"""
+
+    bl_idname = "bathywarp.import_cameras"
+    bl_label = "Import Cameras"
+    bl_options = {"REGISTER", "UNDO"}
+
+    cameras: StringProperty(name="Cameras", description="COLMAP model folder or Metashape XML (default: the panel's)")
+    photos: StringProperty(name="Photos", description="Photos folder (default: the panel's)")
+
+    def execute(self, context):
+        s = context.scene.bathywarp
+        if self.cameras:
+            s.cameras_path = self.cameras
+        if self.photos:
+            s.photos_dir = self.photos
+        if not s.cameras_path:
+            self.report({"ERROR"}, "choose the cameras: a COLMAP model folder or a Metashape camera XML")
+            return {"CANCELLED"}
+        try:
+            block = convert.load_block(s)
+            backgrounds = _backgrounds(block, context)
+        except BathywarpError as exc:
+            return _fail(self, exc)
+        convert.block_to_scene(context.scene, block, backgrounds)
+        convert.block_summary(s, block)
+        for note in block.notes:
+            self.report({"WARNING"}, note)
+        self.report({"INFO"}, f"{len(block.images)} photos, {len(block.cameras)} camera(s), GSD {s.gsd:.3f} m")
+        return {"FINISHED"}
+
+
+def _backgrounds(block, context) -> dict[str, str]:
+    """Photo per image for the camera backgrounds; distorted cameras get undistorted copies (cached)."""
+    from ..core.photos import read_photo, undistorted
+    from ..core.atomic import atomic_path
+    import cv2
+
+    out = {}
+    cache = os.path.join(bpy.app.tempdir or os.path.expanduser("~"), "bathywarp_backgrounds")
+    for im in block.images:
+        if not im.path:
+            continue
+        cam = block.camera_of(im)
+        if not cam.has_distortion:
+            out[im.name] = im.path
+            continue
+        os.makedirs(cache, exist_ok=True)
+        dst = os.path.join(cache, f"{abs(hash((im.path, os.path.getmtime(im.path)))):x}.jpg")
+        if not os.path.isfile(dst):
+            _, img = undistorted(cam, read_photo(im.path, cam))
+            with atomic_path(dst, ".jpg") as tmp:
+                cv2.imwrite(tmp, img if img.dtype == np.uint8 else (img >> 8).astype(np.uint8))
+        out[im.name] = dst
+    return out
+
+
+class BATHYWARP_OT_import_dsm(bpy.types.Operator):
+    """Import a DSM (GeoTIFF, ASCII grid, PLY, XYZ) as a grid mesh, shifted by the block's origin"""
+
+    bl_idname = "bathywarp.import_dsm"
+    bl_label = "Import DSM"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(name="DSM", subtype="FILE_PATH")
+    max_vertices: IntProperty(name="Max vertices", default=0, min=0, description="0: the panel's setting")
+
+    def execute(self, context):
+        s = context.scene.bathywarp
+        if self.filepath:
+            s.dsm_path = self.filepath
+        path = convert.abspath(s.dsm_path)
+        try:
+            if not path:
+                raise BathywarpError("choose a DSM file first")
+            raster = convert.load_raster(path, convert.block_origin(s))
+        except BathywarpError as exc:
+            return _fail(self, exc)
+        block = convert.current_block(s)
+        if block is not None:
+            from ..core.matcher import ground_points
+
+            xmin, xmax, ymin, ymax = raster.extent
+            pts = np.concatenate([ground_points(block.camera_of(im), im.pose, float(np.nanmedian(raster.data)), 64)
+                                  for im in block.images])
+            inside = (pts[:, 0] >= xmin) & (pts[:, 0] <= xmax) & (pts[:, 1] >= ymin) & (pts[:, 1] <= ymax)
+            if not inside.any():
+                self.report({"ERROR"}, f"{path}: the DSM does not overlap the photos' footprints "
+                            "(another coordinate system, or the block's origin not applied?)")
+                return {"CANCELLED"}
+        if s.dsm_object is not None and s.dsm_object.name in bpy.data.objects:
+            old = s.dsm_object
+            mesh = old.data
+            bpy.data.objects.remove(old)
+            if mesh.users == 0:
+                bpy.data.meshes.remove(mesh)
+        obj = convert.raster_to_mesh(raster, "DSM", context.scene.collection, self.max_vertices or s.max_vertices, path)
+        s.dsm_object = obj
+        convert.colour_object(obj, "height", convert.water_level_of(context.scene))
+        convert.show_colours_in_viewports()
+        self.report({"INFO"}, f"DSM {raster.shape[1]}x{raster.shape[0]} cells of {raster.cell:.3f} m, "
+                    f"{len(obj.data.vertices)} vertices")
+        return {"FINISHED"}
+
+
+class BATHYWARP_OT_add_water_plane(bpy.types.Operator):
+    """Add the water plane (or pick the active object); its Z is the water level"""
+
+    bl_idname = "bathywarp.add_water_plane"
+    bl_label = "Add Water Plane"
+    bl_options = {"REGISTER", "UNDO"}
+
+    use_active: bpy.props.BoolProperty(name="Use active object", default=False)
+
+    def execute(self, context):
+        s = context.scene.bathywarp
+        if self.use_active:
+            if context.active_object is None:
+                self.report({"ERROR"}, "no active object to use as the water plane")
+                return {"CANCELLED"}
+            s.water_object = context.active_object
+            convert.water_level_changed(context.scene, from_property=False)
+            return {"FINISHED"}
+        extent = _scene_extent(context.scene)
+        convert.ensure_water_plane(context.scene, extent)
+        return {"FINISHED"}
+
+
+def _scene_extent(scene) -> tuple[float, float, float, float]:
+    s = scene.bathywarp
+    if s.dsm_object is not None and s.dsm_object.name in bpy.data.objects:
+        v = convert.vertex_heights(s.dsm_object)
+    else:
+        objs = [o for o in scene.objects if "bathywarp_iteration" in o]
+        v = convert.vertex_heights(objs[0]) if objs else None
+    if v is None or not len(v):
+        block = convert.current_block(s)
+        c = block.centres if block is not None else np.zeros((1, 3))
+        r = float(np.ptp(c[:, :2], axis=0).max() / 2 + abs(c[:, 2].mean()))
+        v = np.array([[c[:, 0].min() - r, c[:, 1].min() - r, 0], [c[:, 0].max() + r, c[:, 1].max() + r, 0]])
+    return float(v[:, 0].min()), float(v[:, 0].max()), float(v[:, 1].min()), float(v[:, 1].max())
+
+
+class BATHYWARP_OT_set_water_level(bpy.types.Operator):
+    """Set the water level: a value, the mean height of the selected vertices (shoreline), or a check point"""
+
+    bl_idname = "bathywarp.set_water_level"
+    bl_label = "Set Water Level"
+    bl_options = {"REGISTER", "UNDO"}
+
+    source: EnumProperty(name="From", items=[("VALUE", "Value", ""), ("SELECTED", "Selected vertices", ""),
+                                             ("CHECKPOINT", "Check point", "")])
+    value: FloatProperty(name="Water level", unit="LENGTH")
+    checkpoints: StringProperty(name="Check points", subtype="FILE_PATH")
+    point_id: StringProperty(name="Check point id")
+
+    def execute(self, context):
+        s = context.scene.bathywarp
+        if self.source == "VALUE":
+            z = self.value
+        elif self.source == "SELECTED":
+            obj = context.active_object
+            if obj is None or obj.type != "MESH":
+                self.report({"ERROR"}, "select shoreline vertices on a mesh (the DSM) first")
+                return {"CANCELLED"}
+            if obj.mode == "EDIT":
+                obj.update_from_editmode()
+            sel = np.empty(len(obj.data.vertices), dtype=bool)
+            obj.data.vertices.foreach_get("select", sel)
+            if not sel.any():
+                self.report({"ERROR"}, f"no vertex of {obj.name!r} is selected")
+                return {"CANCELLED"}
+            v = convert.vertex_heights(obj)[sel]
+            m = np.asarray(obj.matrix_world)
+            z = float(np.mean(v @ m[:3, 2] + m[2, 3]))
+        else:
+            from ..core.checkpoints import read_checkpoints
+
+            try:
+                cps = read_checkpoints(convert.abspath(self.checkpoints), convert.block_origin(s))
+            except BathywarpError as exc:
+                return _fail(self, exc)
+            if self.point_id not in cps.ids:
+                self.report({"ERROR"}, f"{self.checkpoints}: no check point {self.point_id!r}")
+                return {"CANCELLED"}
+            z = float(cps.xyz[cps.ids.index(self.point_id), 2])
+        s.water_level = z
+        self.report({"INFO"}, f"water level {z:.3f}")
+        return {"FINISHED"}
+
+
+class BATHYWARP_OT_run_correction(bpy.types.Operator):
+    """Run the iterative refraction correction off the main thread (Esc cancels between photos)"""
+
+    bl_idname = "bathywarp.run_correction"
+    bl_label = "Run Correction"
+
+    out_dir: StringProperty(name="Run folder", description="Default: the panel's")
+    _timer = None
+
+    def _prepare(self, context):
+        s = context.scene.bathywarp
+        if self.out_dir:
+            s.out_dir = self.out_dir
+        block = convert.current_block(s)
+        if block is None:
+            block = convert.load_block(s) if s.cameras_path else None
+        if block is None:
+            raise BathywarpError("import the cameras and photos first")
+        settings = convert.correction_settings(context.scene)
+        settings.check()
+        out = convert.abspath(s.out_dir)
+        if not out:
+            raise BathywarpError("choose a run folder (save the .blend first for a relative one)")
+        dsm = convert.abspath(s.dsm_path) or None
+        resume = convert.abspath(s.resume_with) or None
+        ref = convert.abspath(s.reference_path)
+        reference = convert.load_raster(ref, convert.block_origin(s)) if ref else None
+        from ..core.pipeline import run_correction
+
+        def work(progress, cancelled):
+            return run_correction(block, out, settings, provisional_dsm=dsm, resume_with=resume,
+                                  reference=reference, progress=progress, cancelled=cancelled)
+        return work, out
+
+    def execute(self, context):
+        """Blocking run: for scripts and background mode."""
+        try:
+            work, out = self._prepare(context)
+            report = work(None, None)
+        except BathywarpError as exc:
+            return _fail(self, exc)
+        return self._finish(context, report, out)
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        if CURRENT["job"] is not None and CURRENT["job"].running:
+            self.report({"ERROR"}, "a correction is already running")
+            return {"CANCELLED"}
+        try:
+            work, out = self._prepare(context)
+        except BathywarpError as exc:
+            return _fail(self, exc)
+        self._out = out
+        CURRENT["job"] = Job(work).start()
+        s = context.scene.bathywarp
+        s.running, s.progress, s.status = True, 0.0, "starting"
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.25, window=context.window)
+        wm.modal_handler_add(self)
+        wm.progress_begin(0, 100)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        job = CURRENT["job"]
+        s = context.scene.bathywarp
+        if event.type == "ESC" and job is not None and job.running:
+            job.cancel()
+            s.status = "cancelling after the current photo..."
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        s.progress = 100.0 * job.fraction
+        s.status = job.message
+        context.window_manager.progress_update(s.progress)
+        context.workspace.status_text_set(f"Bathywarp: {job.message} ({s.progress:.0f}%)  Esc: cancel")
+        for area in context.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+        if job.running:
+            return {"PASS_THROUGH"}
+        self._end(context)
+        if isinstance(job.error, Cancelled):
+            self.report({"WARNING"}, str(job.error))
+            s.status = "cancelled; run again to resume"
+            return {"CANCELLED"}
+        if job.error is not None:
+            if not isinstance(job.error, BathywarpError):
+                print(job.trace)
+            s.status = "failed"
+            return _fail(self, job.error)
+        return self._finish(context, job.result, self._out)
+
+    def _end(self, context) -> None:
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        context.workspace.status_text_set(None)
+        context.scene.bathywarp.running = False
+
+    def _finish(self, context, report: dict, out: str):
+        s = context.scene.bathywarp
+        convert.load_run(context.scene, report, out)
+        s.status = report["status"]
+        s.progress = 100.0
+        self.report({"INFO"}, f"correction {report['status']}")
+        return {"FINISHED"}
+
+
+class BATHYWARP_OT_cancel_correction(bpy.types.Operator):
+    """Stop the running correction after the current photo (finished work is kept)"""
+
+    bl_idname = "bathywarp.cancel_correction"
+    bl_label = "Cancel"
+
+    def execute(self, context):
+        job = CURRENT["job"]
+        if job is None or not job.running:
+            self.report({"WARNING"}, "no correction is running")
+            return {"CANCELLED"}
+        job.cancel()
+        context.scene.bathywarp.status = "cancelling after the current photo..."
+        return {"FINISHED"}
+
+
+class BATHYWARP_OT_load_run(bpy.types.Operator):
+    """Load the iterations of an existing run folder (e.g. one made with the command line)"""
+
+    bl_idname = "bathywarp.load_run"
+    bl_label = "Load Run"
+    bl_options = {"REGISTER", "UNDO"}
+
+    out_dir: StringProperty(name="Run folder", subtype="DIR_PATH")
+
+    def execute(self, context):
+        from ..core.pipeline import read_report
+
+        s = context.scene.bathywarp
+        if self.out_dir:
+            s.out_dir = self.out_dir
+        out = convert.abspath(s.out_dir)
+        try:
+            report = read_report(out)
+        except BathywarpError as exc:
+            return _fail(self, exc)
+        convert.load_run(context.scene, report, out)
+        s.status = report["status"]
+        return {"FINISHED"}
+
+
+class BATHYWARP_OT_show_iteration(bpy.types.Operator):
+    """Show one iteration's seabed (the others are hidden)"""
+
+    bl_idname = "bathywarp.show_iteration"
+    bl_label = "Show Iteration"
+    bl_options = {"REGISTER", "UNDO"}
+
+    iteration: IntProperty(name="Iteration", min=0)
+
+    def execute(self, context):
+        s = context.scene.bathywarp
+        known = [it.iteration for it in s.iterations_done]
+        if self.iteration not in known:
+            self.report({"ERROR"}, f"iteration {self.iteration} is not loaded (have {known})")
+            return {"CANCELLED"}
+        s.shown_iteration = self.iteration
+        return {"FINISHED"}
+
+
+class BATHYWARP_OT_cross_section(bpy.types.Operator):
+    """Sample every iteration, the reference and the water line along the polyline; draw and export"""
+
+    bl_idname = "bathywarp.cross_section"
+    bl_label = "Cross Section"
+    bl_options = {"REGISTER", "UNDO"}
+
+    png: StringProperty(name="PNG", subtype="FILE_PATH", description="Default: the panel's")
+    csv: StringProperty(name="CSV", subtype="FILE_PATH", description="Default: beside the PNG")
+
+    def execute(self, context):
+        from ..core.profile import plot_profile, sample_profile, write_profile_csv
+
+        s = context.scene.bathywarp
+        obj = s.section_object or context.active_object
+        if obj is None or obj.type not in ("CURVE", "MESH"):
+            self.report({"ERROR"}, "pick a curve (or mesh polyline) drawn over the DSM as the section")
+            return {"CANCELLED"}
+        surfaces = {}
+        origin = convert.block_origin(s)
+        for it in s.iterations_done:
+            surfaces[f"iteration {it.iteration}"] = convert.load_raster(it.dsm_path, origin)
+        if not surfaces and s.dsm_path:
+            surfaces["DSM"] = convert.load_raster(convert.abspath(s.dsm_path), origin)
+        if s.reference_path:
+            surfaces["reference"] = convert.load_raster(convert.abspath(s.reference_path), origin)
+        if not surfaces:
+            self.report({"ERROR"}, "nothing to cut: import a DSM or run (or load) a correction first")
+            return {"CANCELLED"}
+        try:
+            xy = convert.polyline_of(obj)
+            spacing = s.section_spacing or min(r.cell for r in surfaces.values())
+            profile = sample_profile(surfaces, xy, spacing, convert.water_level_of(context.scene))
+            png = convert.abspath(self.png or s.section_png)
+            plot_profile(profile, png, title=f"Cross section along {obj.name}", exaggeration=s.exaggeration)
+            write_profile_csv(profile, convert.abspath(self.csv) if self.csv else os.path.splitext(png)[0] + ".csv")
+        except (BathywarpError, OSError) as exc:
+            return _fail(self, exc)
+        convert.profile_to_curves(context.scene, profile, s.exaggeration)
+        self.report({"INFO"}, f"{len(profile.distance)} samples; plot {png}")
+        return {"FINISHED"}
+
+
+class BATHYWARP_OT_export(bpy.types.Operator):
+    """Export the shown iteration: DSM and depth map (GeoTIFF, original coordinates), photos with cameras"""
+
+    bl_idname = "bathywarp.export"
+    bl_label = "Export"
+
+    directory: StringProperty(name="Folder", subtype="DIR_PATH", description="Default: the panel's")
+    iteration: IntProperty(name="Iteration", default=-1, description="-1: the shown iteration")
+
+    def execute(self, context):
+        from ..core.export import export_iteration
+
+        s = context.scene.bathywarp
+        block = convert.current_block(s)
+        if block is None or not s.iterations_done:
+            self.report({"ERROR"}, "nothing to export: run or load a correction first")
+            return {"CANCELLED"}
+        k = s.shown_iteration if self.iteration < 0 else self.iteration
+        dest = convert.abspath(self.directory or s.export_dir)
+        try:
+            out = export_iteration(convert.abspath(s.out_dir), k, dest, block, convert.water_level_of(context.scene))
+        except (BathywarpError, OSError) as exc:
+            return _fail(self, exc)
+        self.report({"INFO"}, "exported " + ", ".join(os.path.basename(p) for p in out.values()))
+        return {"FINISHED"}
+
+
+CLASSES = (BATHYWARP_OT_import_cameras, BATHYWARP_OT_import_dsm, BATHYWARP_OT_add_water_plane,
+           BATHYWARP_OT_set_water_level, BATHYWARP_OT_run_correction, BATHYWARP_OT_cancel_correction,
+           BATHYWARP_OT_load_run, BATHYWARP_OT_show_iteration, BATHYWARP_OT_cross_section, BATHYWARP_OT_export)
+
+
+def register() -> None:
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+
+
+def unregister() -> None:
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

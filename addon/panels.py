@@ -1,0 +1,163 @@
+"""The Bathywarp tab of the 3D viewport's sidebar, in the order a surveyor works."""
+
+import bpy
+
+
+class _Panel:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Bathywarp"
+
+
+class BATHYWARP_PT_block(_Panel, bpy.types.Panel):
+    bl_label = "Block"
+    bl_idname = "BATHYWARP_PT_block"
+
+    def draw(self, context):
+        s = context.scene.bathywarp
+        col = self.layout.column()
+        col.prop(s, "cameras_path")
+        col.prop(s, "photos_dir")
+        col.operator("bathywarp.import_cameras", icon="OUTLINER_OB_CAMERA")
+        if s.image_count:
+            box = col.box()
+            box.label(text=f"{s.image_count} photos, {s.camera_count} camera(s), GSD {s.gsd:.3f} m")
+            box.label(text=f"origin {s.origin[0]:.2f}, {s.origin[1]:.2f}, {s.origin[2]:.2f}")
+            if s.crs:
+                box.label(text=f"CRS {s.crs[:40]}")
+
+
+class BATHYWARP_PT_dsm(_Panel, bpy.types.Panel):
+    bl_label = "DSM"
+    bl_idname = "BATHYWARP_PT_dsm"
+
+    def draw(self, context):
+        s = context.scene.bathywarp
+        col = self.layout.column()
+        col.prop(s, "dsm_path")
+        col.prop(s, "max_vertices")
+        col.operator("bathywarp.import_dsm", icon="MESH_GRID")
+        if s.dsm_object is not None:
+            col.label(text=f"{s.dsm_object.name}: {len(s.dsm_object.data.vertices)} vertices")
+
+
+class BATHYWARP_PT_water(_Panel, bpy.types.Panel):
+    bl_label = "Water"
+    bl_idname = "BATHYWARP_PT_water"
+
+    def draw(self, context):
+        s = context.scene.bathywarp
+        col = self.layout.column()
+        row = col.row(align=True)
+        row.prop(s, "water_object", text="")
+        row.operator("bathywarp.add_water_plane", text="", icon="ADD")
+        col.prop(s, "water_level")
+        row = col.row(align=True)
+        op = row.operator("bathywarp.set_water_level", text="From Selected Vertices")
+        op.source = "SELECTED"
+        col.separator()
+        col.prop(s, "ior_source", expand=True)
+        if s.ior_source == "VALUE":
+            col.prop(s, "ior")
+        elif s.ior_source == "WATER":
+            col.prop(s, "salinity")
+            col.prop(s, "temperature")
+            col.prop(s, "wavelength")
+            col.label(text=f"n = {s.ior:.4f}")
+        else:
+            col.prop(s, "preset")
+            col.label(text=f"n = {s.ior:.4f}")
+
+
+class BATHYWARP_PT_correction(_Panel, bpy.types.Panel):
+    bl_label = "Correction"
+    bl_idname = "BATHYWARP_PT_correction"
+
+    def draw(self, context):
+        s = context.scene.bathywarp
+        col = self.layout.column()
+        col.prop(s, "mode")
+        sub = col.column()
+        sub.enabled = s.mode != "direct"
+        sub.prop(s, "iterations")
+        sub.prop(s, "step")
+        sub.prop(s, "tolerance")
+        sub.prop(s, "dsm_source")
+        if s.dsm_source == "external":
+            sub.prop(s, "resume_with")
+        col.prop(s, "out_dir")
+        col.prop(s, "reference_path")
+        if s.running:
+            col.progress(factor=s.progress / 100.0, text=s.status)
+            col.operator("bathywarp.cancel_correction", icon="CANCEL")
+        else:
+            col.operator("bathywarp.run_correction", icon="PLAY")
+            col.operator("bathywarp.load_run", icon="FILE_FOLDER")
+            if s.status:
+                col.label(text=s.status)
+
+
+class BATHYWARP_UL_iterations(bpy.types.UIList):
+    def draw_item(self, context, layout, data, item, icon, active_data, active_property, index=0):
+        row = layout.row()
+        row.label(text=f"{item.iteration}")
+        row.label(text="-" if item.iteration == 0 else f"{item.mean_abs_change:.3f} m")
+        row.label(text=f"{100 * item.valid_share:.0f}%")
+        row.label(text="" if item.rmse < 0 else f"RMSE {item.rmse:.3f}")
+
+
+class BATHYWARP_PT_iterations(_Panel, bpy.types.Panel):
+    bl_label = "Iterations"
+    bl_idname = "BATHYWARP_PT_iterations"
+
+    def draw(self, context):
+        s = context.scene.bathywarp
+        col = self.layout.column()
+        if not s.iterations_done:
+            col.label(text="run or load a correction")
+            return
+        row = col.row()
+        for text in ("iter", "mean |change|", "cover", "vs reference"):
+            row.label(text=text)
+        col.template_list("BATHYWARP_UL_iterations", "", s, "iterations_done", s, "iteration_index", rows=4)
+        col.prop(s, "shown_iteration", slider=True)
+        col.prop(s, "colour_mode", expand=True)
+
+
+class BATHYWARP_PT_sections(_Panel, bpy.types.Panel):
+    bl_label = "Cross Sections"
+    bl_idname = "BATHYWARP_PT_sections"
+
+    def draw(self, context):
+        s = context.scene.bathywarp
+        col = self.layout.column()
+        col.prop(s, "section_object")
+        col.prop(s, "exaggeration")
+        col.prop(s, "section_spacing")
+        col.prop(s, "section_png")
+        col.operator("bathywarp.cross_section", icon="IPO_LINEAR")
+
+
+class BATHYWARP_PT_export(_Panel, bpy.types.Panel):
+    bl_label = "Export"
+    bl_idname = "BATHYWARP_PT_export"
+
+    def draw(self, context):
+        s = context.scene.bathywarp
+        col = self.layout.column()
+        col.prop(s, "export_dir")
+        col.operator("bathywarp.export", icon="EXPORT")
+
+
+CLASSES = (BATHYWARP_PT_block, BATHYWARP_PT_dsm, BATHYWARP_PT_water, BATHYWARP_PT_correction,
+           BATHYWARP_UL_iterations, BATHYWARP_PT_iterations, BATHYWARP_PT_sections, BATHYWARP_PT_export)
+
+
+def register() -> None:
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+
+
+def unregister() -> None:
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

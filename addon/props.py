@@ -1,0 +1,136 @@
+"""The add-on's settings: one PropertyGroup on the scene (``scene.bathywarp``)."""
+
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
+                       StringProperty)
+
+
+def _water_presets(self, context):
+    from ..core.presets import water_presets
+
+    items = [(name, name.replace("-", " "), p.get("label", ""), k)
+             for k, (name, p) in enumerate(sorted(water_presets().items()))]
+    return items or [("none", "none", "", 0)]
+
+
+def _on_ior_source(self, context) -> None:
+    from .convert import refresh_ior
+
+    refresh_ior(self)
+
+
+def _on_shown_iteration(self, context) -> None:
+    from .convert import show_iteration
+
+    show_iteration(context.scene, self.shown_iteration)
+
+
+def _on_colour_mode(self, context) -> None:
+    from .convert import recolour_iterations
+
+    recolour_iterations(context.scene)
+
+
+def _on_water_level(self, context) -> None:
+    from .convert import water_level_changed
+
+    water_level_changed(context.scene, from_property=True)
+
+
+class BATHYWARP_PG_iteration(bpy.types.PropertyGroup):
+    """One finished iteration of the run, as listed in the panel."""
+
+    iteration: IntProperty(name="Iteration")
+    mean_change: FloatProperty(name="Mean change", unit="LENGTH", precision=4)
+    mean_abs_change: FloatProperty(name="Mean |change|", unit="LENGTH", precision=4)
+    rms_change: FloatProperty(name="RMS change", unit="LENGTH", precision=4)
+    valid_share: FloatProperty(name="Coverage", subtype="FACTOR")
+    rmse: FloatProperty(name="Seabed RMSE", unit="LENGTH", precision=4, default=-1.0)
+    me: FloatProperty(name="Seabed ME", unit="LENGTH", precision=4)
+    dsm_path: StringProperty(name="DSM", subtype="FILE_PATH")
+
+
+class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
+    # Block
+    cameras_path: StringProperty(name="Cameras", subtype="FILE_PATH",
+                                 description="COLMAP model folder or Metashape camera XML")
+    photos_dir: StringProperty(name="Photos", subtype="DIR_PATH", description="Folder of the original photos")
+    image_count: IntProperty(name="Photos")
+    camera_count: IntProperty(name="Cameras")
+    gsd: FloatProperty(name="GSD", unit="LENGTH", precision=4)
+    origin: bpy.props.FloatVectorProperty(name="Origin", size=3, precision=3,
+                                          description="Offset subtracted from the block's coordinates on import")
+    crs: StringProperty(name="CRS")
+    # DSM
+    dsm_path: StringProperty(name="DSM", subtype="FILE_PATH", description="GeoTIFF, ESRI ASCII grid, PLY or XYZ")
+    dsm_object: PointerProperty(name="DSM mesh", type=bpy.types.Object)
+    max_vertices: IntProperty(name="Max vertices", default=2_000_000, min=1000,
+                              description="Decimate larger rasters to about this many vertices")
+    # Water
+    water_object: PointerProperty(name="Water plane", type=bpy.types.Object,
+                                  description="Its Z is the water level: drag it in the viewport")
+    water_level: FloatProperty(name="Water level", unit="LENGTH", precision=3, update=_on_water_level,
+                               description="Height of the water surface in the block's local frame")
+    ior_source: EnumProperty(name="Index from", update=_on_ior_source, items=[
+        ("VALUE", "Value", "Type the refractive index"),
+        ("WATER", "Salinity/temperature", "Quan & Fry (1995), Eq. 13 of Skarlatos & Agrafiotis (2018)"),
+        ("PRESET", "Preset", "A named water from presets/water.json")])
+    ior: FloatProperty(name="Refractive index", default=1.34, min=1.0, max=1.6, precision=4)
+    salinity: FloatProperty(name="Salinity (PSU)", default=35.0, min=0.0, max=45.0, update=_on_ior_source)
+    temperature: FloatProperty(name="Temperature (°C)", default=20.0, min=-2.0, max=40.0, update=_on_ior_source)
+    wavelength: FloatProperty(name="Wavelength (nm)", default=550.0, min=380.0, max=750.0, update=_on_ior_source)
+    preset: EnumProperty(name="Preset", items=_water_presets, update=_on_ior_source)
+    # Correction
+    mode: EnumProperty(name="Mode", default="snell", items=[
+        ("snell", "Snell (strict)", "Refract each ray and reproject the seabed point it reaches"),
+        ("paper", "Paper (Eq. 12)", "Radial move by c_air/c_mixed, Skarlatos & Agrafiotis (2018)"),
+        ("direct", "Direct", "Match the original photos once with refracted rays")])
+    iterations: IntProperty(name="Iterations", default=4, min=1, max=20)
+    step: IntProperty(name="Grid step (px)", default=16, min=2, max=256)
+    tolerance: FloatProperty(name="Tolerance", unit="LENGTH", default=0.0, min=0.0, precision=4,
+                             description="Stop when the mean absolute change falls below this (0: the GSD)")
+    dsm_source: EnumProperty(name="DSM source", items=[
+        ("embedded", "Embedded matcher", "Bathywarp's own dense matcher builds every iteration's DSM"),
+        ("external", "External", "Stop after each iteration's photos; rebuild the DSM elsewhere")])
+    resume_with: StringProperty(name="External DSM", subtype="FILE_PATH",
+                                description="The DSM you built for the iteration the run waits for")
+    out_dir: StringProperty(name="Run folder", subtype="DIR_PATH", default="//bathywarp_run/")
+    reference_path: StringProperty(name="Reference", subtype="FILE_PATH",
+                                   description="A true / surveyed surface to colour and report against")
+    # Run state (set by the running job)
+    running: BoolProperty(name="Running", default=False)
+    progress: FloatProperty(name="Progress", subtype="PERCENTAGE", min=0.0, max=100.0, precision=0)
+    status: StringProperty(name="Status")
+    # Iterations
+    iterations_done: CollectionProperty(type=BATHYWARP_PG_iteration)
+    iteration_index: IntProperty(name="Selected iteration")
+    shown_iteration: IntProperty(name="Show iteration", min=0, update=_on_shown_iteration)
+    colour_mode: EnumProperty(name="Colour by", update=_on_colour_mode, items=[
+        ("height", "Height", "Height, submerged part tinted blue"),
+        ("depth", "Depth", "Depth below the water"),
+        ("change", "Change", "Difference against the previous iteration"),
+        ("difference", "Difference", "Difference against the reference surface")])
+    # Cross sections
+    section_object: PointerProperty(name="Polyline", type=bpy.types.Object,
+                                    description="A curve or mesh object drawn over the DSM")
+    exaggeration: FloatProperty(name="Vertical exaggeration", default=5.0, min=1.0, max=100.0)
+    section_spacing: FloatProperty(name="Sample spacing", unit="LENGTH", default=0.0, min=0.0,
+                                   description="0: the DSM's cell size")
+    section_png: StringProperty(name="Plot", subtype="FILE_PATH", default="//cross_section.png")
+    # Export
+    export_dir: StringProperty(name="Export to", subtype="DIR_PATH", default="//bathywarp_export/")
+
+
+CLASSES = (BATHYWARP_PG_iteration, BATHYWARP_PG_settings)
+
+
+def register() -> None:
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.bathywarp = PointerProperty(type=BATHYWARP_PG_settings)
+
+
+def unregister() -> None:
+    del bpy.types.Scene.bathywarp
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)
