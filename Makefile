@@ -5,11 +5,13 @@
 PYTHON ?= $(shell command -v python3.11 2>/dev/null || command -v python3)
 VENV := .venv
 VENV2 := .venv-np2
+VENV3 := .venv-bpy42
 BIN := $(VENV)/bin
 BIN2 := $(VENV2)/bin
+BIN3 := $(VENV3)/bin
 DEMO_OUT ?= demo_out
 
-.PHONY: setup setup-np2 demo test test-core test-addon test-np2 bench build clean
+.PHONY: setup setup-np2 setup-bpy42 demo test test-core test-addon test-np2 test-bpy42 bench build clean
 
 setup: $(VENV)/.installed
 $(VENV)/.installed: requirements.txt pyproject.toml
@@ -32,6 +34,14 @@ DEMO_BLOCK ?= --format 800x600 --strips 3 --photos-per-strip 5 --samples 12 --se
 DEMO_FLAGS = --images $(DEMO_OUT)/block/photos --cameras $(DEMO_OUT)/block/colmap --water-level 0 --ior 1.34 \
 	--reference $(DEMO_OUT)/block/truth_dsm.tif
 
+setup-bpy42: $(VENV3)/.installed
+$(VENV3)/.installed: requirements-bpy42.txt pyproject.toml
+	test -x $(BIN3)/python || $(PYTHON) -m venv $(VENV3)
+	$(BIN3)/python -m pip install -q --upgrade pip
+	$(BIN3)/python -m pip install -q -r requirements-bpy42.txt
+	$(BIN3)/python -m pip install -q --no-deps -e .
+	touch $@
+
 demo: setup
 	$(BIN)/python -m bathywarp theory --focal-mm 4.3 --pixel-um 1.55 --format 4000x3000 --height 100 \
 	    --overlap 80 --apparent-depth 15 --ior 1.34 --png $(DEMO_OUT)/theory.png
@@ -39,9 +49,11 @@ demo: setup
 	$(BIN)/python -m bathywarp correct $(DEMO_FLAGS) --mode snell --iterations 4 --out $(DEMO_OUT)/snell
 	$(BIN)/python -m bathywarp correct $(DEMO_FLAGS) --mode direct --dsm $(DEMO_OUT)/snell/iter_00/dsm.tif \
 	    --out $(DEMO_OUT)/direct
-	@echo "demo: planner map $(DEMO_OUT)/theory.png, block $(DEMO_OUT)/block, runs $(DEMO_OUT)/snell and $(DEMO_OUT)/direct"
+	$(BIN)/python examples/make_demo_blend.py $(DEMO_OUT)
+	@echo "demo: planner map $(DEMO_OUT)/theory.png, block $(DEMO_OUT)/block, runs $(DEMO_OUT)/snell and $(DEMO_OUT)/direct,"
+	@echo "      $(DEMO_OUT)/demo.blend with $(DEMO_OUT)/overview.png and $(DEMO_OUT)/cross_section.png"
 
-test: test-core test-addon test-np2
+test: test-core test-addon test-np2 test-bpy42
 
 test-core: setup
 	$(BIN)/python -m pytest -m "not bpy" tests
@@ -52,6 +64,9 @@ test-addon: setup
 test-np2: setup-np2
 	$(BIN2)/python -m pytest -m "not bpy" tests
 
+test-bpy42: setup-bpy42
+	$(BIN3)/python -m pytest -m bpy tests/test_addon.py tests/test_addon_operators.py
+
 bench: setup
 	$(BIN)/python bench/raycast.py
 	$(BIN)/python bench/warp_speed.py
@@ -61,4 +76,4 @@ build: setup
 	$(BIN)/python build.py
 
 clean:
-	rm -rf $(VENV) $(VENV2) build dist wheels $(DEMO_OUT) .pytest_cache
+	rm -rf $(VENV) $(VENV2) $(VENV3) build dist wheels $(DEMO_OUT) bench_out .pytest_cache

@@ -375,17 +375,20 @@ def polyline_of(obj: bpy.types.Object) -> np.ndarray:
 
 
 def profile_to_curves(scene: bpy.types.Scene, profile, exaggeration: float) -> list[bpy.types.Object]:
-    """Each sampled surface as a poly curve standing on the polyline, heights exaggerated about the water."""
+    """Each sampled surface as a poly curve standing on the polyline: a curtain above the highest
+    sample, the lowest sample at its foot, heights exaggerated ``exaggeration`` times."""
     coll = _collection(scene, SECTION_COLLECTION)
     for obj in list(coll.objects):
         data = obj.data
         bpy.data.objects.remove(obj)
         if data is not None and data.users == 0:
             bpy.data.curves.remove(data)
-    base = profile.water_level if profile.water_level is not None else 0.0
     lines = dict(profile.heights)
     if profile.water_level is not None:
         lines["water level"] = np.full(len(profile.distance), profile.water_level)
+    finite = np.concatenate([z[np.isfinite(z)] for z in lines.values()])
+    z_lo, z_hi = float(finite.min()), float(finite.max())
+    foot = z_hi + 0.05 * max(z_hi - z_lo, 1.0)
     out = []
     for k, (name, z) in enumerate(lines.items()):
         curve = bpy.data.curves.new(f"Section {name}", "CURVE")
@@ -398,9 +401,19 @@ def profile_to_curves(scene: bpy.types.Scene, profile, exaggeration: float) -> l
                 continue
             spline = curve.splines.new("POLY")
             spline.points.add(b - a - 1)
-            zz = base + exaggeration * (z[a:b] - base)
+            zz = foot + exaggeration * (z[a:b] - z_lo)
             co = np.column_stack([profile.xy[a:b], zz, np.ones(b - a)]).astype(np.float32)
             spline.points.foreach_set("co", co.ravel())
+        from ..core.profile import line_colour
+
+        rgb = line_colour(k, water=name == "water level" and profile.water_level is not None)
+        mat = bpy.data.materials.get(f"Bathywarp section {name}") or bpy.data.materials.new(f"Bathywarp section {name}")
+        mat.diffuse_color = (*rgb, 1.0)
+        if mat.node_tree is not None:
+            bsdf = next((n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED"), None)
+            if bsdf is not None:
+                bsdf.inputs["Base Color"].default_value = (*rgb, 1.0)
+        curve.materials.append(mat)
         obj = bpy.data.objects.new(f"Section {name}", curve)
         obj["bathywarp_section"] = name
         coll.objects.link(obj)

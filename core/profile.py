@@ -66,6 +66,13 @@ def write_profile_csv(profile: Profile, path: str) -> None:
 
 _COLOURS = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148), (75, 86, 140),
             (194, 119, 227), (127, 127, 127), (34, 189, 188), (207, 190, 23)]   # BGR, tab10
+WATER_COLOUR = (235, 206, 135)
+
+
+def line_colour(index: int, water: bool = False) -> tuple[float, float, float]:
+    """RGB in [0, 1] of the ``index``-th profile line (or the water line), as the PNG draws it."""
+    b, g, r = WATER_COLOUR if water else _COLOURS[index % len(_COLOURS)]
+    return r / 255.0, g / 255.0, b / 255.0
 
 
 def _ticks(lo: float, hi: float, n: int = 6) -> NDArray[np.float64]:
@@ -117,8 +124,8 @@ def plot_profile(profile: Profile, path: str, title: str = "Cross section", size
         for k in range(0, w, 24):
             a, b = p[0, 0] + k, min(p[0, 0] + k + 12, p[1, 0])
             if a < p[1, 0]:
-                cv2.line(img, (a, p[0, 1]), (b, p[0, 1]), (235, 206, 135), 2, cv2.LINE_AA)
-        legend.append(("water level", (235, 206, 135)))
+                cv2.line(img, (a, p[0, 1]), (b, p[0, 1]), WATER_COLOUR, 2, cv2.LINE_AA)
+        legend.append(("water level", WATER_COLOUR))
     for k, (name, z) in enumerate(profile.heights.items()):
         colour = _COLOURS[k % len(_COLOURS)]
         ok = np.isfinite(z)

@@ -16,7 +16,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def run_blender_python(code: str, env: dict | None = None) -> dict:
     """Run ``code`` with bpy in a subprocess; it must print one JSON line last."""
-    r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True,
+    # bpy 4.2's module crashes while exiting once a property with an update callback was registered
+    # (even a trivial one, after unregistering it); Blender itself exits differently. Skip finalisation.
+    code = textwrap.dedent(code) + "\nimport os as _os, sys as _sys\n_sys.stdout.flush(); _sys.stderr.flush(); _os._exit(0)\n"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        env={**os.environ, **(env or {})}, timeout=600)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     return json.loads(r.stdout.strip().splitlines()[-1])

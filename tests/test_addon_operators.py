@@ -1,0 +1,156 @@
+"""The add-on's operators in EXEC mode on a small rendered block (bpy module, fresh interpreter each)."""
+import json
+import os
+
+import numpy as np
+
+from bathywarp.core.io_geotiff import read_geotiff
+from bathywarp.core.profile import sample_profile
+from tests.test_addon import run_blender_python
+
+PRELUDE = """
+    import json, os, sys
+    import bpy, numpy as np
+    import bathywarp
+    bathywarp.register()
+    D = os.environ["BATHYWARP_BLOCK"]
+    scene = bpy.context.scene
+    s = scene.bathywarp
+    def run(op, **kw):
+        try:
+            return sorted(op(**kw)), ""
+        except RuntimeError as exc:          # an operator's ERROR report, as bpy.ops raises it
+            return ["CANCELLED"], str(exc)
+"""
+
+
+def _run(code, sim_block, tmp_path):
+    return run_blender_python(PRELUDE + code, env={"BATHYWARP_BLOCK": sim_block, "TMP": str(tmp_path)})
+
+
+def test_cameras_and_dsm_mesh_match_the_core(sim_block, tmp_path):
+    out = _run("""
+    from bpy_extras.object_utils import world_to_camera_view
+    from bathywarp.core.loaders import load_cameras
+    from bathywarp.core.camera import project
+    print(run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=D + "/photos"))
+    print(run(bpy.ops.bathywarp.import_dsm, filepath=D + "/truth_dsm.tif"))
+    block = load_cameras(D + "/colmap")
+    obj = s.dsm_object
+    co = np.empty(len(obj.data.vertices) * 3, np.float32); obj.data.vertices.foreach_get("co", co)
+    v = co.reshape(-1, 3).astype(np.float64)
+    worst = 0.0
+    for im in block.images:
+        cam_obj = bpy.data.objects[im.name]
+        cam = block.camera_of(im)
+        px = project(cam, im.pose, v[::997])
+        ok = np.isfinite(px[:, 0]) & (px[:, 0] > 0) & (px[:, 0] < cam.width) & (px[:, 1] > 0) & (px[:, 1] < cam.height)
+        import mathutils
+        b = np.array([tuple(world_to_camera_view(scene, cam_obj, mathutils.Vector(p)))[:2] for p in v[::997][ok]])
+        bl = np.column_stack([b[:, 0] * cam.width, (1.0 - b[:, 1]) * cam.height])
+        worst = max(worst, float(np.max(np.abs(bl - px[ok]))))
+    bg = bpy.data.objects[block.images[0].name].data.background_images[0].image.filepath
+    print(json.dumps({"worst_px": worst, "verts": v[::5000].tolist(), "cams": len([o for o in scene.objects if "bathywarp_image" in o]),
+                      "bg": bg, "images": s.image_count, "stride": obj["bathywarp_stride"]}))
+    """, sim_block, tmp_path)
+    assert out["cams"] == out["images"] == 8
+    assert out["worst_px"] < 0.5, out["worst_px"]
+    assert out["bg"].endswith("IMG_0001.png")
+    truth = read_geotiff(os.path.join(sim_block, "truth_dsm.tif"))
+    v = np.array(out["verts"])
+    assert out["stride"] == 1
+    assert np.max(np.abs(v[:, 2] - truth.sample(v[:, 0], v[:, 1]))) < 1e-5     # float32 of the raster's values
+
+
+def test_water_plane_drag_reaches_the_core(sim_block, tmp_path):
+    out = _run("""
+    from bathywarp.addon import convert
+    run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=D + "/photos")
+    run(bpy.ops.bathywarp.add_water_plane)
+    s.water_object.location.z = 0.75          # what dragging the plane does
+    bpy.context.view_layer.update()
+    after_drag = s.water_level
+    core_level = convert.correction_settings(scene).water_level
+    s.water_level = -0.5                      # typing the value moves the plane
+    print(json.dumps({"drag": after_drag, "core": core_level, "plane": s.water_object.location.z}))
+    """, sim_block, tmp_path)
+    assert out["drag"] == out["core"] == 0.75
+    assert out["plane"] == -0.5
+
+
+def test_one_iteration_through_the_operator_equals_the_cli(sim_block, tmp_path, run_cli):
+    truth = os.path.join(sim_block, "truth_dsm.tif")
+    code, _, err = run_cli("correct", "--images", os.path.join(sim_block, "photos"), "--cameras",
+                           os.path.join(sim_block, "colmap"), "--dsm", truth, "--water-level", "0", "--ior", "1.34",
+                           "--iterations", "1", "--out", str(tmp_path / "cli"), "--json")
+    assert code == 0, err
+    out = _run(f"""
+    run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=D + "/photos")
+    s.dsm_path = D + "/truth_dsm.tif"
+    s.ior, s.iterations, s.water_level = 1.34, 1, 0.0
+    r = run(bpy.ops.bathywarp.run_correction, out_dir={str(tmp_path / "op")!r})
+    shown = [o.name for o in scene.objects if "bathywarp_iteration" in o]
+    print(json.dumps({{"r": r, "items": len(s.iterations_done), "shown": shown}}))
+    """, sim_block, tmp_path)
+    assert out["r"][0] == ["FINISHED"], out
+    assert out["items"] == 2 and len(out["shown"]) == 2
+    a = read_geotiff(str(tmp_path / "cli" / "iter_01" / "dsm.tif")).data
+    b = read_geotiff(str(tmp_path / "op" / "iter_01" / "dsm.tif")).data
+    assert np.array_equal(np.isnan(a), np.isnan(b)) and np.nanmax(np.abs(a - b)) == 0.0
+
+
+def test_cross_section_samples_equal_the_core(sim_block, tmp_path):
+    out = _run(f"""
+    run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=D + "/photos")
+    s.reference_path = D + "/truth_dsm.tif"
+    run(bpy.ops.bathywarp.import_dsm, filepath=D + "/truth_dsm.tif")
+    curve = bpy.data.curves.new("line", "CURVE"); sp = curve.splines.new("POLY"); sp.points.add(2)
+    for k, p in enumerate([(-40, -10), (10, 5), (60, 20)]):
+        sp.points[k].co = (p[0], p[1], 0.0, 1.0)
+    ob = bpy.data.objects.new("line", curve); scene.collection.objects.link(ob)
+    s.section_object = ob
+    r = run(bpy.ops.bathywarp.cross_section, png={str(tmp_path / "sec.png")!r})
+    curves = [o.name for o in scene.objects if "bathywarp_section" in o]
+    print(json.dumps({{"r": r, "curves": curves}}))
+    """, sim_block, tmp_path)
+    assert out["r"][0] == ["FINISHED"], out
+    assert "Section reference" in out["curves"] and "Section water level" in out["curves"]
+    assert (tmp_path / "sec.png").stat().st_size > 10000
+    rows = [ln.split(",") for ln in (tmp_path / "sec.csv").read_text().splitlines()]
+    head, rows = rows[0], np.array([[float(c) if c else np.nan for c in r] for r in rows[1:]])
+    truth = read_geotiff(os.path.join(sim_block, "truth_dsm.tif"))
+    ref = sample_profile({"t": truth}, [(-40, -10), (10, 5), (60, 20)], truth.cell)
+    assert head[:3] == ["distance", "x", "y"] and "reference" in head
+    assert np.allclose(rows[:, 0], ref.distance, atol=1e-3)
+    col = head.index("reference")
+    assert np.allclose(rows[:, col], ref.heights["t"], atol=1e-4, equal_nan=True)
+
+
+def test_bad_input_reports_and_leaves_the_scene_unchanged(sim_block, tmp_path):
+    out = _run(f"""
+    import shutil
+    from bathywarp.core.io_geotiff import read_geotiff, write_geotiff
+    def names(): return sorted(o.name for o in bpy.data.objects) + sorted(m.name for m in bpy.data.meshes)
+    before = names()
+    results = {{}}
+    results["folder"] = run(bpy.ops.bathywarp.import_cameras, cameras="/nonexistent/model", photos=D + "/photos")
+    few = os.environ["TMP"] + "/few"; shutil.copytree(D + "/photos", few); os.remove(few + "/IMG_0004.png")
+    results["missing"] = run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=few)
+    results["unchanged"] = names() == before
+    run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=D + "/photos")
+    before = names()
+    far = read_geotiff(D + "/truth_dsm.tif").shifted(dx=20000.0)
+    write_geotiff(far, os.environ["TMP"] + "/far.tif")
+    results["outside"] = run(bpy.ops.bathywarp.import_dsm, filepath=os.environ["TMP"] + "/far.tif")
+    results["nodsm"] = run(bpy.ops.bathywarp.import_dsm, filepath=os.environ["TMP"] + "/none.tif")
+    results["unchanged2"] = names() == before
+    s.ior = 1.34; s.water_level = 500.0
+    results["water"] = run(bpy.ops.bathywarp.run_correction, out_dir=os.environ["TMP"] + "/run")
+    print(json.dumps(results))
+    """, sim_block, tmp_path)
+    assert out["folder"][0] == ["CANCELLED"] and "/nonexistent/model" in out["folder"][1]
+    assert out["missing"][0] == ["CANCELLED"] and "IMG_0004.png" in out["missing"][1]
+    assert out["outside"][0] == ["CANCELLED"] and "does not overlap" in out["outside"][1]
+    assert out["nodsm"][0] == ["CANCELLED"] and "none.tif" in out["nodsm"][1]
+    assert out["water"][0] == ["CANCELLED"] and "above" in out["water"][1]
+    assert out["unchanged"] and out["unchanged2"]
