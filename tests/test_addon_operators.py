@@ -1,5 +1,4 @@
 """The add-on's operators in EXEC mode on a small rendered block (bpy module, fresh interpreter each)."""
-import json
 import os
 
 import numpy as np
@@ -127,7 +126,7 @@ def test_cross_section_samples_equal_the_core(sim_block, tmp_path):
 
 
 def test_bad_input_reports_and_leaves_the_scene_unchanged(sim_block, tmp_path):
-    out = _run(f"""
+    out = _run("""
     import shutil
     from bathywarp.core.io_geotiff import read_geotiff, write_geotiff
     def names(): return sorted(o.name for o in bpy.data.objects) + sorted(m.name for m in bpy.data.meshes)
@@ -154,3 +153,48 @@ def test_bad_input_reports_and_leaves_the_scene_unchanged(sim_block, tmp_path):
     assert out["nodsm"][0] == ["CANCELLED"] and "none.tif" in out["nodsm"][1]
     assert out["water"][0] == ["CANCELLED"] and "above" in out["water"][1]
     assert out["unchanged"] and out["unchanged2"]
+
+
+def test_panels_draw_every_section(sim_block, tmp_path):
+    """Each panel's draw() against a recording layout: every property and operator it names exists."""
+    out = _run(f"""
+    from bathywarp.addon import panels
+    class Layout:
+        def __init__(self, log): self.log = log; self.enabled = True
+        def column(self, **kw): return Layout(self.log)
+        def row(self, **kw): return Layout(self.log)
+        def box(self): return Layout(self.log)
+        def separator(self): pass
+        def label(self, text="", **kw): self.log.append(("label", text))
+        def progress(self, **kw): self.log.append(("progress", kw.get("text")))
+        def prop(self, data, name, **kw):
+            assert name in data.bl_rna.properties, name
+            self.log.append(("prop", name))
+        def operator(self, idname, **kw):
+            mod, op = idname.split(".")
+            assert hasattr(getattr(bpy.ops, mod), op), idname
+            self.log.append(("op", idname))
+            class Props: pass
+            return Props()
+        def template_list(self, cls, _id, data, coll, active_data, active, **kw):
+            assert cls in dir(bpy.types) and coll in data.bl_rna.properties and active in active_data.bl_rna.properties
+            self.log.append(("list", coll))
+    def draw_all():
+        log = []
+        for cls in panels.CLASSES:
+            if issubclass(cls, bpy.types.Panel):
+                cls.draw(type("P", (), {{"layout": Layout(log)}})(), bpy.context)
+        return log
+    empty = draw_all()
+    run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=D + "/photos")
+    s.dsm_path = D + "/truth_dsm.tif"; s.iterations = 1; s.ior_source = "WATER"
+    run(bpy.ops.bathywarp.run_correction, out_dir={str(tmp_path / "run")!r})
+    s.running = True
+    full = draw_all()
+    print(json.dumps({{"empty": len(empty), "full": full, "ior": s.ior}}))
+    """, sim_block, tmp_path)
+    ops = {v for k, v in out["full"] if k == "op"}
+    assert {"bathywarp.import_cameras", "bathywarp.import_dsm", "bathywarp.add_water_plane",
+            "bathywarp.cancel_correction", "bathywarp.cross_section", "bathywarp.export"} <= ops
+    assert ("list", "iterations_done") in [tuple(x) for x in out["full"]]
+    assert abs(out["ior"] - 1.3408) < 1e-4          # salinity 35, 20 C, 550 nm

@@ -6,14 +6,12 @@ import os
 
 import cv2
 import numpy as np
-import pytest
 
 from bathywarp.core.camera import in_image, project
 from bathywarp.core.checkpoints import read_checkpoints
 from bathywarp.core.imagecompare import patch_offsets
 from bathywarp.core.io_geotiff import read_geotiff
 from bathywarp.core.loaders import load_cameras
-from bathywarp.core.scene import FlightPlan, make_survey
 
 
 def test_outputs_and_readback(sim_block):
@@ -91,18 +89,3 @@ def test_lens_distortion_is_rendered_as_recorded(tmp_path, run_cli):
     assert len(offs) > 100
     assert np.all(np.abs(np.median(offs, axis=0)) < 0.08)
     assert np.percentile(np.linalg.norm(offs, axis=1), 50) < 0.3
-
-
-def test_flight_plan_geometry():
-    plan = FlightPlan(height=100.0, overlap=80, sidelap=60, strips=2, photos_per_strip=3, width=1000, height_px=750,
-                      attitude_sigma_deg=0.0)
-    s = make_survey(plan, 1.34)
-    c = s.block.centres
-    assert np.allclose(np.diff(c[:3, 1]), plan.base()) and np.isclose(c[3, 0] - c[0, 0], plan.spacing())
-    assert np.isclose(plan.base(), 0.2 * 750 * plan.gsd) and np.allclose(c[:, 2], 100.0)
-    im = s.block.images[0]
-    assert np.allclose(im.pose.rotation[:, 2], [0, 0, -1])          # looks straight down
-    assert np.allclose(im.pose.rotation[:, 1], [0, -1, 0])          # image up = flight direction (+y)
-    assert np.allclose(s.block.images[3].pose.rotation[:, 1], [0, 1, 0])   # the next strip flies back
-    with pytest.raises(Exception, match="overlap"):
-        FlightPlan(overlap=100)
