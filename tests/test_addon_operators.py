@@ -54,6 +54,7 @@ def test_cameras_and_dsm_mesh_match_the_core(sim_block, tmp_path):
     """, sim_block, tmp_path)
     assert out["cams"] == out["images"] == 8
     assert out["worst_px"] < 0.5, out["worst_px"]
+    print(f"Blender camera vs core projection: worst {out['worst_px']:.2e} px")
     assert out["bg"].endswith("IMG_0001.png")
     truth = read_geotiff(os.path.join(sim_block, "truth_dsm.tif"))
     v = np.array(out["verts"])
