@@ -132,7 +132,7 @@ def test_bad_input_reports_and_leaves_the_scene_unchanged(sim_block, tmp_path):
     from bathywarp.core.io_geotiff import read_geotiff, write_geotiff
     def names(): return sorted(o.name for o in bpy.data.objects) + sorted(m.name for m in bpy.data.meshes)
     before = names()
-    results = {{}}
+    results = {}
     results["folder"] = run(bpy.ops.bathywarp.import_cameras, cameras="/nonexistent/model", photos=D + "/photos")
     few = os.environ["TMP"] + "/few"; shutil.copytree(D + "/photos", few); os.remove(few + "/IMG_0004.png")
     results["missing"] = run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=few)
