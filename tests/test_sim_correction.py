@@ -233,3 +233,33 @@ def test_warp_verb_keeps_format_metadata_and_originals(sim_block, tmp_path, run_
     assert code == 0, err
     w = cv2.imread(str(tmp_path / "out16" / b.images[0].name), cv2.IMREAD_UNCHANGED)
     assert w.dtype == np.uint16 and w.shape == (360, 480, 3)
+
+
+def test_correction_factor_and_report_on_the_rendered_block(sim_block, snell_run, tmp_path, run_cli):
+    """001's methods on the simulator's truth: c = median true/apparent depth ratio, 3 beats 2 beats 1."""
+    out, _ = snell_run
+    dsm0 = os.path.join(out, "iter_00", "dsm.tif")
+    cps = os.path.join(sim_block, "checkpoints.csv")
+    code, stdout, err = run_cli("calibrate-cf", "--dsm", dsm0, "--checkpoints", cps, "--water-level", "0",
+                                "--trials", "300", "--apply", str(tmp_path / "cf.tif"), "--json")
+    assert code == 0, err
+    res = json.loads(stdout.strip().splitlines()[-1])
+    from bathywarp.core.cf import pair_depths
+    from bathywarp.core.checkpoints import read_checkpoints
+
+    cp = read_checkpoints(cps)
+    pairs = pair_depths(cp.ids, cp.xyz, read_geotiff(dsm0), 0.0)
+    deep = pairs.real > 0.5
+    assert abs(res["c"] - np.median(pairs.real[deep] / pairs.apparent[deep])) < 0.02
+    m = res["cross_validation"]["methods"]
+    assert m["3"]["rmse_mean"] < m["2"]["rmse_mean"] < m["1"]["rmse_mean"]
+    assert res["c"] > 1.34                                            # oblique rays: as 001 found in the field
+    assert os.path.isfile(tmp_path / "cf.tif") and os.path.isfile(tmp_path / "cf_depth.tif")
+    code, stdout, err = run_cli("evaluate", "--run", out, "--checkpoints", cps, "--reference",
+                                os.path.join(sim_block, "truth_dsm.tif"), "--water-level", "0",
+                                "--report", str(tmp_path / "report.html"), "--json")
+    assert code == 0, err
+    ev = json.loads(stdout.strip().splitlines()[-1])
+    rmse = [ev["dsms"][f"iteration {k:02d}"]["raster"]["seabed"]["rmse"] for k in range(4)]
+    assert rmse[3] < rmse[1] < rmse[0]
+    assert (tmp_path / "report.html").stat().st_size > 20000
