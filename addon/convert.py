@@ -419,3 +419,24 @@ def profile_to_curves(scene: bpy.types.Scene, profile, exaggeration: float) -> l
         coll.objects.link(obj)
         out.append(obj)
     return out
+
+
+# ------------------------------------------------------------------------------------------ check points
+def checkpoints_to_object(scene: bpy.types.Scene, cps, previous: bpy.types.Object | None) -> bpy.types.Object:
+    """A vertex-only mesh of the check points; each vertex's id is in the string attribute ``bathywarp_id``."""
+    if previous is not None and previous.name in bpy.data.objects:
+        mesh = previous.data
+        bpy.data.objects.remove(previous)
+        if mesh.users == 0:
+            bpy.data.meshes.remove(mesh)
+    mesh = bpy.data.meshes.new("Check points")
+    mesh.vertices.add(len(cps))
+    mesh.vertices.foreach_set("co", cps.xyz.astype(np.float32).ravel())
+    attr = mesh.attributes.new("bathywarp_id", "STRING", "POINT")
+    for k, pid in enumerate(cps.ids):
+        attr.data[k].value = pid.encode("utf-8")
+    mesh.update()
+    obj = bpy.data.objects.new("Check points", mesh)
+    obj.show_name = True
+    scene.collection.objects.link(obj)
+    return obj

@@ -452,9 +452,140 @@ class BATHYWARP_OT_export(bpy.types.Operator):
         return {"FINISHED"}
 
 
+class BATHYWARP_OT_import_checkpoints(bpy.types.Operator):
+    """Import check points (CSV id,x,y,z) as a mesh object whose vertices carry the point ids"""
+
+    bl_idname = "bathywarp.import_checkpoints"
+    bl_label = "Import Check Points"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(name="Check points", subtype="FILE_PATH")
+
+    def execute(self, context):
+        from ..core.checkpoints import read_checkpoints
+
+        s = context.scene.bathywarp
+        if self.filepath:
+            s.checkpoints_path = self.filepath
+        try:
+            cps = read_checkpoints(convert.abspath(s.checkpoints_path), convert.block_origin(s))
+        except BathywarpError as exc:
+            return _fail(self, exc)
+        s.checkpoints_object = convert.checkpoints_to_object(context.scene, cps, s.checkpoints_object)
+        self.report({"INFO"}, f"{len(cps)} check points")
+        return {"FINISHED"}
+
+
+def _provisional_dsm(s) -> str:
+    for it in s.iterations_done:
+        if it.iteration == 0:
+            return it.dsm_path
+    path = convert.abspath(s.dsm_path)
+    if not path:
+        raise BathywarpError("no uncorrected DSM: import one or run (load) a correction first")
+    return path
+
+
+class BATHYWARP_OT_calibrate_cf(bpy.types.Operator):
+    """Fit the depth correction factor c at the check points (Partama et al. 2023, methods 1-3)"""
+
+    bl_idname = "bathywarp.calibrate_cf"
+    bl_label = "Calibrate Correction Factor"
+
+    def execute(self, context):
+        import json
+
+        from ..core.cf import cross_validate, depth_bands, fit_factor, pair_depths
+        from ..core.checkpoints import read_checkpoints
+
+        s = context.scene.bathywarp
+        zw = convert.water_level_of(context.scene)
+        try:
+            dsm_path = _provisional_dsm(s)
+            dsm = convert.load_raster(dsm_path, convert.block_origin(s))
+            cps = read_checkpoints(convert.abspath(s.checkpoints_path), convert.block_origin(s))
+            pairs = pair_depths(cps.ids, cps.xyz, dsm, zw, path=s.checkpoints_path)
+            c = fit_factor(pairs.apparent, pairs.real)
+            cv = cross_validate(pairs, s.cf_trials, s.cf_train_fraction)
+        except BathywarpError as exc:
+            return _fail(self, exc)
+        s.cf_result = json.dumps({"c": c, "dsm": dsm_path, "methods": cv["methods"], "seabed": len(pairs.ids),
+                                  "land": len(pairs.land_ids), "outside": pairs.outside,
+                                  "bands": depth_bands(pairs.real, pairs.real - c * pairs.apparent)})
+        if pairs.outside:
+            self.report({"WARNING"}, f"{len(pairs.outside)} check points off the DSM: {', '.join(pairs.outside[:10])}")
+        self.report({"INFO"}, f"c = {c:.4f}; validation RMSE {cv['methods']['3']['rmse_mean']:.3f} m")
+        return {"FINISHED"}
+
+
+class BATHYWARP_OT_apply_cf(bpy.types.Operator):
+    """Apply the calibrated c to the uncorrected DSM: corrected elevations and depths (GeoTIFF) and a mesh"""
+
+    bl_idname = "bathywarp.apply_cf"
+    bl_label = "Apply Correction Factor"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(name="Output", subtype="FILE_PATH", description="Default: in the export folder")
+
+    def execute(self, context):
+        import json
+
+        from ..core.cf import apply_factor
+        from ..core.io_geotiff import write_geotiff
+
+        s = context.scene.bathywarp
+        if not s.cf_result:
+            self.report({"ERROR"}, "calibrate the correction factor first")
+            return {"CANCELLED"}
+        res = json.loads(s.cf_result)
+        o = convert.block_origin(s)
+        dsm = convert.load_raster(res["dsm"], o)
+        elev, depth = apply_factor(dsm, convert.water_level_of(context.scene), res["c"])
+        out = convert.abspath(self.filepath) or os.path.join(convert.abspath(s.export_dir), "dsm_cf.tif")
+        try:
+            write_geotiff(elev.shifted(o[0], o[1], o[2]), out)
+            write_geotiff(depth, os.path.splitext(out)[0] + "_depth.tif")
+        except OSError as exc:
+            return _fail(self, exc)
+        obj = convert.raster_to_mesh(elev, f"Seabed c={res['c']:.3f}", context.scene.collection, s.max_vertices, out)
+        convert.colour_object(obj, "height", convert.water_level_of(context.scene))
+        self.report({"INFO"}, f"corrected DSM {out}")
+        return {"FINISHED"}
+
+
+class BATHYWARP_OT_accuracy_report(bpy.types.Operator):
+    """Write the HTML accuracy report of every iteration against the check points and reference; open it"""
+
+    bl_idname = "bathywarp.accuracy_report"
+    bl_label = "Accuracy Report"
+
+    open_report: bpy.props.BoolProperty(name="Open", default=True)
+
+    def execute(self, context):
+        from ..core.evaluation_report import evaluate_all
+
+        s = context.scene.bathywarp
+        if not s.iterations_done:
+            self.report({"ERROR"}, "run or load a correction first")
+            return {"CANCELLED"}
+        path = convert.abspath(s.report_path)
+        try:
+            evaluate_all([], convert.abspath(s.out_dir), convert.abspath(s.checkpoints_path) or None,
+                         convert.abspath(s.reference_path) or None, None,
+                         convert.water_level_of(context.scene) + float(s.origin[2]), path)
+        except (BathywarpError, OSError) as exc:
+            return _fail(self, exc)
+        if self.open_report and not bpy.app.background:
+            bpy.ops.wm.url_open(url="file://" + path)
+        self.report({"INFO"}, f"report {path}")
+        return {"FINISHED"}
+
+
 CLASSES = (BATHYWARP_OT_import_cameras, BATHYWARP_OT_import_dsm, BATHYWARP_OT_add_water_plane,
            BATHYWARP_OT_set_water_level, BATHYWARP_OT_run_correction, BATHYWARP_OT_cancel_correction,
-           BATHYWARP_OT_load_run, BATHYWARP_OT_show_iteration, BATHYWARP_OT_cross_section, BATHYWARP_OT_export)
+           BATHYWARP_OT_load_run, BATHYWARP_OT_show_iteration, BATHYWARP_OT_cross_section, BATHYWARP_OT_export,
+           BATHYWARP_OT_import_checkpoints, BATHYWARP_OT_calibrate_cf, BATHYWARP_OT_apply_cf,
+           BATHYWARP_OT_accuracy_report)
 
 
 def register() -> None:

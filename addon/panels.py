@@ -138,6 +138,32 @@ class BATHYWARP_PT_sections(_Panel, bpy.types.Panel):
         col.operator("bathywarp.cross_section", icon="IPO_LINEAR")
 
 
+class BATHYWARP_PT_accuracy(_Panel, bpy.types.Panel):
+    bl_label = "Accuracy"
+    bl_idname = "BATHYWARP_PT_accuracy"
+
+    def draw(self, context):
+        import json
+
+        s = context.scene.bathywarp
+        col = self.layout.column()
+        col.prop(s, "checkpoints_path")
+        col.operator("bathywarp.import_checkpoints", icon="EMPTY_AXIS")
+        col.prop(s, "cf_trials")
+        col.prop(s, "cf_train_fraction")
+        col.operator("bathywarp.calibrate_cf", icon="LINENUMBERS_ON")
+        if s.cf_result:
+            res = json.loads(s.cf_result)
+            box = col.box()
+            box.label(text=f"c = {res['c']:.4f} ({res['seabed']} in water, {res['land']} on land)")
+            for m, name in (("1", "c = 1"), ("2", "c = 1.34"), ("3", "fitted")):
+                r = res["methods"][m]
+                box.label(text=f"{name:>9}: RMSE {r['rmse_mean']:.3f} ± {r['rmse_std']:.3f} m, ME {r['me_mean']:+.3f} m")
+            col.operator("bathywarp.apply_cf", icon="MOD_DISPLACE")
+        col.prop(s, "report_path")
+        col.operator("bathywarp.accuracy_report", icon="TEXT")
+
+
 class BATHYWARP_PT_export(_Panel, bpy.types.Panel):
     bl_label = "Export"
     bl_idname = "BATHYWARP_PT_export"
@@ -150,7 +176,8 @@ class BATHYWARP_PT_export(_Panel, bpy.types.Panel):
 
 
 CLASSES = (BATHYWARP_PT_block, BATHYWARP_PT_dsm, BATHYWARP_PT_water, BATHYWARP_PT_correction,
-           BATHYWARP_UL_iterations, BATHYWARP_PT_iterations, BATHYWARP_PT_sections, BATHYWARP_PT_export)
+           BATHYWARP_UL_iterations, BATHYWARP_PT_iterations, BATHYWARP_PT_sections, BATHYWARP_PT_accuracy,
+           BATHYWARP_PT_export)
 
 
 def register() -> None:

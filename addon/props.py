@@ -117,6 +117,13 @@ class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
     section_spacing: FloatProperty(name="Sample spacing", unit="LENGTH", default=0.0, min=0.0,
                                    description="0: the DSM's cell size")
     section_png: StringProperty(name="Plot", subtype="FILE_PATH", default="//cross_section.png")
+    # Accuracy (check points, correction factor, report)
+    checkpoints_path: StringProperty(name="Check points", subtype="FILE_PATH", description="CSV: id, x, y, z")
+    checkpoints_object: PointerProperty(name="Check point object", type=bpy.types.Object)
+    cf_trials: IntProperty(name="Trials", default=1000, min=10, max=100000)
+    cf_train_fraction: FloatProperty(name="Training share", default=0.5, min=0.1, max=0.9, subtype="FACTOR")
+    cf_result: StringProperty(name="Calibration", description="The last calibration, as JSON")
+    report_path: StringProperty(name="Report", subtype="FILE_PATH", default="//bathywarp_report.html")
     # Export
     export_dir: StringProperty(name="Export to", subtype="DIR_PATH", default="//bathywarp_export/")
 

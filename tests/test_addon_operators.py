@@ -199,3 +199,33 @@ def test_panels_draw_every_section(sim_block, tmp_path):
             "bathywarp.cancel_correction", "bathywarp.cross_section", "bathywarp.export"} <= ops
     assert ("list", "iterations_done") in [tuple(x) for x in out["full"]]
     assert abs(out["ior"] - 1.3408) < 1e-4          # salinity 35, 20 C, 550 nm
+
+
+def test_check_points_calibration_and_report_in_the_panel(sim_block, tmp_path, run_cli):
+    out = _run(f"""
+    run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=D + "/photos")
+    s.ior, s.iterations, s.water_level = 1.34, 1, 0.0
+    s.reference_path = D + "/truth_dsm.tif"
+    run(bpy.ops.bathywarp.run_correction, out_dir={str(tmp_path / "run")!r})
+    print(run(bpy.ops.bathywarp.import_checkpoints, filepath=D + "/checkpoints.csv"))
+    obj = s.checkpoints_object
+    ids = [d.value.decode() if isinstance(d.value, bytes) else d.value for d in obj.data.attributes["bathywarp_id"].data]
+    s.cf_trials = 200
+    r1 = run(bpy.ops.bathywarp.calibrate_cf)
+    s.export_dir = {str(tmp_path / "export")!r}
+    r2 = run(bpy.ops.bathywarp.apply_cf)
+    s.report_path = {str(tmp_path / "report.html")!r}
+    r3 = run(bpy.ops.bathywarp.accuracy_report)
+    print(json.dumps({{"ids": ids, "n": len(obj.data.vertices), "cf": json.loads(s.cf_result), "r": [r1, r2, r3]}}))
+    """, sim_block, tmp_path)
+    assert all(r[0] == ["FINISHED"] for r in out["r"]), out["r"]
+    assert out["n"] == len(out["ids"]) > 10 and out["ids"][0].startswith("sea_")
+    code, stdout, err = run_cli("calibrate-cf", "--dsm", str(tmp_path / "run" / "iter_00" / "dsm.tif"), "--checkpoints",
+                                os.path.join(sim_block, "checkpoints.csv"), "--water-level", "0", "--trials", "10",
+                                "--json")
+    assert code == 0, err
+    import json as _json
+
+    assert abs(_json.loads(stdout.strip().splitlines()[-1])["c"] - out["cf"]["c"]) < 1e-12
+    assert (tmp_path / "export" / "dsm_cf.tif").is_file() and (tmp_path / "export" / "dsm_cf_depth.tif").is_file()
+    assert (tmp_path / "report.html").stat().st_size > 10000
