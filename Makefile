@@ -31,8 +31,7 @@ $(VENV2)/.installed: requirements-np2.txt pyproject.toml
 
 # The demo block: 15 photos of 800x600 rendered through water by Cycles (about 1-2 min on 2 cores).
 DEMO_BLOCK ?= --format 800x600 --strips 3 --photos-per-strip 5 --samples 12 --seed 7
-DEMO_FLAGS = --images $(DEMO_OUT)/block/photos --cameras $(DEMO_OUT)/block/colmap --water-level 0 --ior 1.34 \
-	--reference $(DEMO_OUT)/block/truth_dsm.tif
+DEMO_FLAGS = --images $(DEMO_OUT)/block/photos --cameras $(DEMO_OUT)/block/colmap --water-level 0 --ior 1.34
 
 setup-bpy42: $(VENV3)/.installed
 $(VENV3)/.installed: requirements-bpy42.txt pyproject.toml
@@ -46,12 +45,16 @@ demo: setup
 	$(BIN)/python -m bathywarp theory --focal-mm 4.3 --pixel-um 1.55 --format 4000x3000 --height 100 \
 	    --overlap 80 --apparent-depth 15 --ior 1.34 --png $(DEMO_OUT)/theory.png
 	$(BIN)/python -m bathywarp simulate $(DEMO_OUT)/block $(DEMO_BLOCK)
-	$(BIN)/python -m bathywarp correct $(DEMO_FLAGS) --mode snell --iterations 4 --out $(DEMO_OUT)/snell
-	$(BIN)/python -m bathywarp correct $(DEMO_FLAGS) --mode direct --dsm $(DEMO_OUT)/snell/iter_00/dsm.tif \
-	    --out $(DEMO_OUT)/direct
-	$(BIN)/python examples/make_demo_blend.py $(DEMO_OUT)
-	@echo "demo: planner map $(DEMO_OUT)/theory.png, block $(DEMO_OUT)/block, runs $(DEMO_OUT)/snell and $(DEMO_OUT)/direct,"
-	@echo "      $(DEMO_OUT)/demo.blend with $(DEMO_OUT)/overview.png and $(DEMO_OUT)/cross_section.png"
+	$(BIN)/python -m bathywarp correct $(DEMO_FLAGS) --reference $(DEMO_OUT)/block/truth_dsm.tif \
+	    --mode snell --iterations 3 --tolerance 0 --out $(DEMO_OUT)/compare/snell
+	$(BIN)/python -m bathywarp compare $(DEMO_FLAGS) --checkpoints $(DEMO_OUT)/block/checkpoints.csv \
+	    --reference $(DEMO_OUT)/block/truth_dsm.tif --iterations 3 --out $(DEMO_OUT)/compare
+	$(BIN)/python -m bathywarp evaluate --run $(DEMO_OUT)/compare/snell --checkpoints $(DEMO_OUT)/block/checkpoints.csv \
+	    --reference $(DEMO_OUT)/block/truth_dsm.tif --water-level 0 --report $(DEMO_OUT)/report.html
+	$(BIN)/python examples/make_demo_blend.py $(DEMO_OUT) $(DEMO_OUT)/compare/snell
+	@echo "demo: planner map $(DEMO_OUT)/theory.png, block $(DEMO_OUT)/block, runs in $(DEMO_OUT)/compare,"
+	@echo "      $(DEMO_OUT)/report.html, $(DEMO_OUT)/compare/compare.html, $(DEMO_OUT)/demo.blend with"
+	@echo "      $(DEMO_OUT)/overview.png and $(DEMO_OUT)/cross_section.png"
 
 test: test-core test-addon test-np2 test-bpy42
 

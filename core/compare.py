@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
-
 from .block import Block
 from .cf import apply_factor, fit_factor, pair_depths
 from .checkpoints import read_checkpoints
 from .dietrich import per_point_correction
 from .errors import SettingsError
-from .evaluate import against_raster, at_checkpoints
+from .accuracy import compare_surfaces
+from .evaluate import at_checkpoints
 from .io_geotiff import write_geotiff
 from .loaders import load_dsm
 from .pipeline import CorrectionSettings, run_correction
@@ -63,14 +62,16 @@ def compare_methods(block: Block, out: str, water_level: float, ior: float, chec
             s = at_checkpoints(dsm, cps.ids, cps.xyz, water_level)["seabed"]
             row.update(cp_n=s.get("n"), cp_rmse=s.get("rmse"), cp_me=s.get("me"))
         if ref is not None:
-            s = against_raster(dsm, ref, water_level)["seabed"]
-            row.update(ref_rmse=s.get("rmse"), ref_me=s.get("me"), ref_rmse_gsd=(s.get("rmse") or np.nan) / gsd)
+            # METHOD §7: the submerged DSM over cells deeper than 0.5 m.
+            s = compare_surfaces(dsm, ref, water_level, min_depth=0.5, gsd=gsd)["seabed"]
+            row.update(ref_rmse=s.get("rmse"), ref_me=s.get("me"), ref_rmse_gsd=s.get("rmse_gsd"))
         rows.append(row)
     cols = [("method", "method", "")]
     if cps is not None:
         cols += [("cp_n", "check points", "d"), ("cp_rmse", "RMSE m", ".3f"), ("cp_me", "ME m", "+.3f")]
     if ref is not None:
-        cols += [("ref_rmse", "RMSE vs reference m", ".3f"), ("ref_me", "ME m", "+.3f"), ("ref_rmse_gsd", "RMSE GSD", ".2f")]
+        cols += [("ref_rmse", "RMSE vs reference (deeper than 0.5 m) m", ".3f"), ("ref_me", "ME m", "+.3f"),
+                 ("ref_rmse_gsd", "RMSE GSD", ".2f")]
     res = {"gsd": gsd, "rows": rows, "notes": notes}
     rh.write_report(os.path.join(out, "compare.html"), "Bathywarp: every correction on one block",
                     [("Seabed accuracy per method", rh.table(rows, cols) + "".join(f"<p>{n}</p>" for n in notes))], res)

@@ -3,8 +3,8 @@
     python examples/make_demo_blend.py demo_out            # with the bpy module
     blender --background --python examples/make_demo_blend.py -- demo_out
 
-Expects demo_out/block (from `bathywarp simulate`) and demo_out/snell (from `bathywarp
-correct`), as `make demo` makes them. Writes demo_out/demo.blend (cameras with their
+Expects demo_out/block (from `bathywarp simulate`) and a run folder (from `bathywarp
+correct`; default demo_out/snell, `make demo` passes demo_out/compare/snell). Writes demo_out/demo.blend (cameras with their
 photos, the provisional DSM, every iteration's seabed, the water plane, one cross
 section), demo_out/overview.png (a Cycles render) and demo_out/cross_section.png/.csv.
 """
@@ -18,7 +18,7 @@ import bpy
 import mathutils
 
 
-def main(out: str) -> None:
+def main(out: str, run: str | None = None) -> None:
     import bathywarp
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -26,7 +26,8 @@ def main(out: str) -> None:
         bathywarp.register()
     scene = bpy.context.scene
     s = scene.bathywarp
-    block, run = os.path.join(out, "block"), os.path.join(out, "snell")
+    block = os.path.join(out, "block")
+    run = run or os.path.join(out, "snell")
     bpy.ops.bathywarp.import_cameras(cameras=os.path.join(block, "colmap"), photos=os.path.join(block, "photos"))
     bpy.ops.bathywarp.import_dsm(filepath=os.path.join(run, "iter_00", "dsm.tif"))
     s.dsm_object.hide_set(True)          # the provisional DSM is iteration 0 below; keep it, hidden
@@ -62,8 +63,13 @@ def _render_overview(scene: bpy.types.Scene, path: str) -> None:
     cam_data.clip_end = 2000.0
     cam = bpy.data.objects.new("Overview", cam_data)
     scene.collection.objects.link(cam)
-    target = mathutils.Vector((10.0, 0.0, -3.0))
-    cam.location = target + mathutils.Vector((-95.0, -120.0, 85.0))
+    seabeds = [o for o in scene.objects if "bathywarp_iteration" in o]
+    corners = [o.matrix_world @ mathutils.Vector(c) for o in seabeds for c in o.bound_box]
+    lo = mathutils.Vector((min(c.x for c in corners), min(c.y for c in corners), min(c.z for c in corners)))
+    hi = mathutils.Vector((max(c.x for c in corners), max(c.y for c in corners), max(c.z for c in corners)))
+    target = (lo + hi) / 2
+    size = max(hi.x - lo.x, hi.y - lo.y)
+    cam.location = target + mathutils.Vector((-0.55, -0.75, 0.55)) * size
     cam.rotation_euler = (target - cam.location).to_track_quat("-Z", "Y").to_euler()
     sun_data = bpy.data.lights.new("Sun", "SUN")
     sun_data.energy = 3.0
@@ -92,4 +98,4 @@ def _render_overview(scene: bpy.types.Scene, path: str) -> None:
 
 if __name__ == "__main__":
     args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
-    main(args[0] if args else "demo_out")
+    main(args[0] if args else "demo_out", args[1] if len(args) > 1 else None)
