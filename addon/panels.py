@@ -55,6 +55,13 @@ class BATHYWARP_PT_water(_Panel, bpy.types.Panel):
         row = col.row(align=True)
         op = row.operator("bathywarp.set_water_level", text="From Selected Vertices")
         op.source = "SELECTED"
+        if s.checkpoints_path:
+            row = col.row(align=True)
+            row.prop(s, "water_point_id", text="")
+            op = row.operator("bathywarp.set_water_level", text="From Check Point")
+            op.source = "CHECKPOINT"
+            op.checkpoints = s.checkpoints_path
+            op.point_id = s.water_point_id
         col.separator()
         col.prop(s, "ior_source", expand=True)
         if s.ior_source == "VALUE":

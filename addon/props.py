@@ -71,6 +71,8 @@ class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
                                   description="Its Z is the water level: drag it in the viewport")
     water_level: FloatProperty(name="Water level", unit="LENGTH", precision=3, update=_on_water_level,
                                description="Height of the water surface in the block's local frame")
+    water_point_id: StringProperty(name="Check point", description="Id of a check point on the waterline "
+                                   "(from the Accuracy section's check point file)")
     ior_source: EnumProperty(name="Index from", update=_on_ior_source, items=[
         ("VALUE", "Value", "Type the refractive index"),
         ("WATER", "Salinity/temperature", "Quan & Fry (1995), Eq. 13 of Skarlatos & Agrafiotis (2018)"),

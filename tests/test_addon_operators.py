@@ -72,10 +72,16 @@ def test_water_plane_drag_reaches_the_core(sim_block, tmp_path):
     after_drag = s.water_level
     core_level = convert.correction_settings(scene).water_level
     s.water_level = -0.5                      # typing the value moves the plane
-    print(json.dumps({"drag": after_drag, "core": core_level, "plane": s.water_object.location.z}))
+    typed_plane = s.water_object.location.z
+    run(bpy.ops.bathywarp.set_water_level, source="CHECKPOINT", checkpoints=D + "/checkpoints.csv", point_id="land_001")
+    from_point = s.water_level
+    print(json.dumps({"drag": after_drag, "core": core_level, "plane": typed_plane, "point": from_point,
+                      "plane_after_point": s.water_object.location.z}))
     """, sim_block, tmp_path)
     assert out["drag"] == out["core"] == 0.75
     assert out["plane"] == -0.5
+    land = [ln.split(",") for ln in open(os.path.join(sim_block, "checkpoints.csv")) if ln.startswith("land_001,")][0]
+    assert abs(out["point"] - float(land[3])) < 1e-6 and abs(out["plane_after_point"] - out["point"]) < 1e-6
 
 
 def test_one_iteration_through_the_operator_equals_the_cli(sim_block, tmp_path, run_cli):
@@ -175,7 +181,11 @@ def test_panels_draw_every_section(sim_block, tmp_path):
             mod, op = idname.split(".")
             assert hasattr(getattr(bpy.ops, mod), op), idname
             self.log.append(("op", idname))
-            class Props: pass
+            class Props:
+                def __setattr__(self, key, value):
+                    assert key in bpy.types.Operator.bl_rna_get_subclass_py(
+                        "BATHYWARP_OT_" + idname.split(".")[1]).__annotations__, key
+                    object.__setattr__(self, key, value)
             return Props()
         def template_list(self, cls, _id, data, coll, active_data, active, **kw):
             assert cls in dir(bpy.types) and coll in data.bl_rna.properties and active in active_data.bl_rna.properties
@@ -189,6 +199,7 @@ def test_panels_draw_every_section(sim_block, tmp_path):
     empty = draw_all()
     run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=D + "/photos")
     s.dsm_path = D + "/truth_dsm.tif"; s.iterations = 1; s.ior_source = "WATER"
+    s.checkpoints_path = D + "/checkpoints.csv"; s.water_point_id = "land_001"
     run(bpy.ops.bathywarp.run_correction, out_dir={str(tmp_path / "run")!r})
     s.running = True
     full = draw_all()
