@@ -36,6 +36,14 @@ examples:
   bathywarp theory --focal-mm 4.3 --pixel-um 1.55 --format 4000x3000 \\
       --height 100 --overlap 80 --apparent-depth 15 --ior 1.34 --png map.png
   bathywarp index --salinity 35 --temperature 20 --wavelength 550
+  bathywarp simulate block --also-dry
+  bathywarp correct --images block/photos --cameras block/colmap --water-level 0 \\
+      --ior 1.34 --reference block/truth_dsm.tif --out run
+  bathywarp evaluate --run run --checkpoints block/checkpoints.csv --water-level 0 \\
+      --report report.html
+
+A typical survey: correct (or warp + your own MVS + correct --resume-with), then
+calibrate-cf and evaluate against check points; compare puts every method in one table.
 
 Run 'bathywarp VERB --help' for the manual of a verb.
 """
