@@ -8,7 +8,9 @@ index the matches are triangulated with refracted rays: the direct correction.
 from __future__ import annotations
 
 import os
+import threading
 import time
+from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -22,7 +24,7 @@ from .errors import InputError, SettingsError
 from .intersect import intersect_lines
 from .matcher import (MatchSettings, Pair, ground_points, match_pair, rectify, rectifying_rotation,
                       select_pairs, triangulate_disparity)
-from .photos import read_gray
+from .photos import check_photo_size, read_gray
 from .progress import CancelCheck, Progress, check_cancel
 from .raster import Raster
 from .surface import WaterSurface
@@ -238,13 +240,25 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
     pairs = select_pairs(block, z_mid, settings)
     if not pairs:
         raise InputError(block.source, "no pair of photos overlaps with a useful baseline")
-    cache: dict[int, np.ndarray] = {}
+    for im in block.images:             # every photo checked (header only) before any matching
+        check_photo_size(im.path, block.camera_of(im))
+    n_threads = threads or min(4, os.cpu_count() or 1)
+    cache: OrderedDict[int, np.ndarray] = OrderedDict()
+    lock = threading.Lock()
+    keep = 2 * n_threads + 4            # grey photos held at once: memory does not grow with the block
 
     def gray(k: int) -> np.ndarray:
-        if k not in cache:
-            im = block.images[k]
-            cache[k] = read_gray(im.path, block.camera_of(im))
-        return cache[k]
+        with lock:
+            if k in cache:
+                cache.move_to_end(k)
+                return cache[k]
+        im = block.images[k]
+        img = read_gray(im.path, block.camera_of(im))
+        with lock:
+            cache[k] = img
+            while len(cache) > keep:
+                cache.popitem(last=False)
+        return img
 
     def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
         il, ir = block.images[pair.left], block.images[pair.right]
@@ -259,10 +273,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
         return idx, z, len(pts)
 
     order = sorted(range(len(pairs)), key=lambda k: (pairs[k].left, pairs[k].right))
-    for k in range(len(block.images)):      # read every photo once, checking sizes, before matching
-        gray(k)
     results = []
-    n_threads = threads or min(4, os.cpu_count() or 1)
     with ThreadPoolExecutor(max_workers=n_threads) as pool:
         futures = [pool.submit(one, pairs[k]) for k in order]
         for done, fut in enumerate(futures, start=1):

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import os
+from typing import Iterator
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -95,8 +96,8 @@ def read_ply(path: str | os.PathLike[str]) -> NDArray[np.float64]:
     return xyz
 
 
-def read_xyz(path: str | os.PathLike[str]) -> NDArray[np.float64]:
-    """(N, 3) points of a text file with x y z in the first columns (space, tab, comma or ;)."""
+def iter_xyz(path: str | os.PathLike[str], chunk: int = 1_000_000) -> Iterator[NDArray[np.float64]]:
+    """(≤ chunk, 3) blocks of a text file with x y z in the first columns (space, tab, comma or ;)."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise InputError(path, "point file does not exist")
@@ -107,7 +108,8 @@ def read_xyz(path: str | os.PathLike[str]) -> NDArray[np.float64]:
             delim = csv.Sniffer().sniff(sample, delimiters=",; \t").delimiter
         except csv.Error:
             delim = None
-        pts = []
+        pts: list[list[float]] = []
+        seen = 0
         for lineno, line in enumerate(fh, start=1):
             s = line.strip()
             if not s or s.startswith("#") or s.startswith("//"):
@@ -116,17 +118,31 @@ def read_xyz(path: str | os.PathLike[str]) -> NDArray[np.float64]:
             try:
                 pts.append([float(p) for p in parts[:3]])
             except ValueError:
-                if not pts and lineno == 1:
+                if not seen and not pts and lineno == 1:
                     continue  # a header line
                 raise InputError(path, f"line {lineno}: non-numeric value in {s[:60]!r}") from None
             if len(pts[-1]) < 3:
                 raise InputError(path, f"line {lineno}: fewer than 3 columns")
-    if not pts:
-        raise InputError(path, "no points")
+            if len(pts) >= chunk:
+                yield _checked(pts, path)
+                seen += len(pts)
+                pts = []
+        if pts:
+            yield _checked(pts, path)
+        elif not seen:
+            raise InputError(path, "no points")
+
+
+def _checked(pts: list[list[float]], path: str) -> NDArray[np.float64]:
     xyz = np.asarray(pts, dtype=np.float64)
     if not np.all(np.isfinite(xyz)):
         raise InputError(path, "points contain NaN or inf")
     return xyz
+
+
+def read_xyz(path: str | os.PathLike[str]) -> NDArray[np.float64]:
+    """(N, 3) points of a text file with x y z in the first columns (space, tab, comma or ;)."""
+    return np.concatenate(list(iter_xyz(path)))
 
 
 def read_points(path: str | os.PathLike[str]) -> NDArray[np.float64]:

@@ -34,6 +34,47 @@ def decode_photo(data: bytes | NDArray[np.uint8], path: str, camera: Camera | No
     return image
 
 
+def photo_size(path: str) -> tuple[int, int] | None:
+    """(width, height) from a PNG or JPEG header without decoding; None for other formats."""
+    import struct
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(26)
+            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+                return struct.unpack(">II", head[16:24])
+            if head[:2] != b"\xff\xd8":
+                return None
+            fh.seek(2)
+            while True:
+                marker = fh.read(2)
+                if len(marker) < 2 or marker[0] != 0xFF:
+                    return None
+                if marker[1] in (0xD8, 0x01) or 0xD0 <= marker[1] <= 0xD7:
+                    continue
+                length = struct.unpack(">H", fh.read(2))[0]
+                if 0xC0 <= marker[1] <= 0xCF and marker[1] not in (0xC4, 0xC8, 0xCC):
+                    h, w = struct.unpack(">HH", fh.read(5)[1:5])
+                    return w, h
+                fh.seek(length - 2, 1)
+    except (OSError, struct.error):
+        return None
+
+
+def check_photo_size(path: str, camera: Camera) -> None:
+    """Raise like :func:`read_photo` when the photo's size differs from its camera's (header only when possible)."""
+    if not os.path.isfile(path):
+        raise InputError(path, "photo does not exist")
+    size = photo_size(path)
+    if size is None:
+        read_photo(path, camera)
+        return
+    w, h = size
+    if (w, h) != (camera.width, camera.height):
+        raise InputError(path, f"photo is {w}x{h} but its camera is {camera.width}x{camera.height}: "
+                         "wrong photos folder, or photos resized after calibration")
+
+
 def to_gray8(image: NDArray) -> NDArray[np.uint8]:
     """8-bit grey for matching (16-bit scaled, alpha dropped)."""
     if image.ndim == 3:

@@ -1,4 +1,4 @@
-"""Reference point clouds, streamed in chunks: LAS/LAZ (laspy), PLY and XYZ."""
+"""Reference point clouds in chunks: LAS/LAZ (laspy) and XYZ text streamed, PLY read at once."""
 from __future__ import annotations
 
 import os
@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import InputError
-from .io_pointcloud import read_points
+from .io_pointcloud import iter_xyz, read_points
 
 CHUNK = 2_000_000
 
@@ -30,6 +30,10 @@ def iter_cloud(path: str, chunk: int = CHUNK, origin: NDArray[np.float64] | None
         except (laspy.errors.LaspyException, OSError, ValueError) as exc:
             raise InputError(path, f"LAS/LAZ cannot be read ({exc})") from None
         return
-    pts = read_points(path) - o
-    for s in range(0, len(pts), chunk):
-        yield pts[s:s + chunk]
+    if path.lower().endswith(".ply"):
+        pts = read_points(path) - o          # binary PLY: one array read (24 bytes a point)
+        for s in range(0, len(pts), chunk):
+            yield pts[s:s + chunk]
+        return
+    for pts in iter_xyz(path, chunk):        # text: streamed
+        yield pts - o

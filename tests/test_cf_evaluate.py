@@ -149,3 +149,17 @@ def test_per_point_camera_correction_recovers_an_analytic_point():
     out, used = per_point_correction(dsm, block, 0.0, n)
     assert used.data[4, 15] == 1 and out.data[4, 15] == pytest.approx(-depth, abs=1e-9)
     assert abs(apparent) < depth / 1.34                    # off nadir: shallower than nadir refraction says
+
+
+def test_text_clouds_stream_in_chunks(tmp_path):
+    from bathywarp.core.io_pointcloud import read_xyz
+    from bathywarp.core.references import iter_cloud
+
+    pts = np.random.default_rng(5).uniform(0, 10, (2503, 3))
+    (tmp_path / "c.xyz").write_text("x y z\n" + "".join(f"{a} {b} {c}\n" for a, b, c in pts))
+    chunks = list(iter_cloud(str(tmp_path / "c.xyz"), chunk=1000, origin=np.array([1.0, 2.0, 3.0])))
+    assert [len(c) for c in chunks] == [1000, 1000, 503]
+    assert np.allclose(np.concatenate(chunks), pts - [1, 2, 3]) and np.allclose(read_xyz(tmp_path / "c.xyz"), pts)
+    (tmp_path / "bad.xyz").write_text("1 2 3\n4 5 x\n")
+    with pytest.raises(InputError, match="line 2"):
+        list(iter_cloud(str(tmp_path / "bad.xyz")))

@@ -206,3 +206,23 @@ def test_flight_plan_geometry():
     assert np.allclose(s.block.images[3].pose.rotation[:, 1], [0, 1, 0])   # the next strip flies back
     with pytest.raises(Exception, match="overlap"):
         FlightPlan(overlap=100)
+
+
+def test_photo_sizes_are_read_from_headers(tmp_path):
+    import cv2
+
+    from bathywarp.core.photos import check_photo_size, photo_size
+
+    img = np.zeros((37, 53, 3), np.uint8)
+    ok, buf = cv2.imencode(".jpg", img)
+    exif = b"\xff\xe1\x00\x10Exif\x00\x00MM\x00\x2a\x00\x00\x00\x08"
+    (tmp_path / "a.jpg").write_bytes(buf.tobytes()[:2] + exif + buf.tobytes()[2:])
+    cv2.imwrite(str(tmp_path / "b.png"), img[..., 0].astype(np.uint16))
+    cv2.imwrite(str(tmp_path / "c.tif"), img)
+    assert photo_size(str(tmp_path / "a.jpg")) == (53, 37) and photo_size(str(tmp_path / "b.png")) == (53, 37)
+    assert photo_size(str(tmp_path / "c.tif")) is None
+    with pytest.raises(InputError, match="53x37 but its camera is 50x40"):
+        check_photo_size(str(tmp_path / "c.tif"), Camera("PINHOLE", 50, 40, [40, 40, 25, 20]))
+    with pytest.raises(InputError, match="a.jpg.*53x37"):
+        check_photo_size(str(tmp_path / "a.jpg"), Camera("PINHOLE", 50, 40, [40, 40, 25, 20]))
+    check_photo_size(str(tmp_path / "b.png"), Camera("PINHOLE", 53, 37, [40, 40, 26.5, 18.5]))
