@@ -280,7 +280,7 @@ def correction_settings(scene: bpy.types.Scene):
     s = scene.bathywarp
     return CorrectionSettings(water_level=water_level_of(scene), ior=float(s.ior), mode=s.mode,
                               iterations=int(s.iterations), tolerance=float(s.tolerance) or None,
-                              step=int(s.step), dsm_source=s.dsm_source)
+                              step=int(s.step), dsm_source=s.dsm_source, relaxation=float(s.relaxation))
 
 
 def iteration_collection(scene: bpy.types.Scene, k: int) -> bpy.types.Collection:

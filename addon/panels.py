@@ -88,6 +88,7 @@ class BATHYWARP_PT_correction(_Panel, bpy.types.Panel):
         sub.enabled = s.mode != "direct"
         sub.prop(s, "iterations")
         sub.prop(s, "step")
+        sub.prop(s, "relaxation")
         sub.prop(s, "tolerance")
         sub.prop(s, "dsm_source")
         if s.dsm_source == "external":

@@ -89,6 +89,8 @@ class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
         ("direct", "Direct", "Match the original photos once with refracted rays")])
     iterations: IntProperty(name="Iterations", default=4, min=1, max=20)
     step: IntProperty(name="Grid step (px)", default=16, min=2, max=256)
+    relaxation: FloatProperty(name="Relaxation", default=1.0, min=0.5, max=2.0,
+                              description="1: the paper's plain iteration; 1.5 converges in fewer iterations")
     tolerance: FloatProperty(name="Tolerance", unit="LENGTH", default=0.0, min=0.0, precision=4,
                              description="Stop when the mean absolute change falls below this (0: the GSD)")
     dsm_source: EnumProperty(name="DSM source", items=[

@@ -8,7 +8,7 @@ Renders (or reuses, in --work) two through-water blocks with `bathywarp simulate
 - fixed point: wet photos warped with the true seabed vs the dry photos, median and
              95th percentile displacement over submerged pixels (snell and paper);
 - the methods: uncorrected (DSM of the original photos), depth x 1.34, paper warp and
-             snell warp (each iteration), direct refracted matching,
+             snell warp (each iteration; snell also over-relaxed, W = 1.5), direct refracted matching,
 
 and prints RMSE and mean error (DSM - truth; positive = too shallow) of the seabed
 deeper than 0.5 m, in metres and in GSD, with the coverage. Results also go to
@@ -107,7 +107,12 @@ def bench_block(block_dir: str, iterations: int) -> dict:
             paper = rep
         else:
             res["rows"].append(row("direct (refracted matching)", 1, rep["iterations"][-1]["accuracy"]))
-    for name, rep in (("paper warp", paper), ("snell warp", snell)):
+    t = time.perf_counter()
+    relaxed = run_correction(wet, os.path.join(runs, "snell_relaxed"),
+                             CorrectionSettings(zw, n, "snell", iterations, 0.0, relaxation=1.5),
+                             provisional_dsm=provisional, reference=truth)
+    timings["snell relaxed"] = round(time.perf_counter() - t, 1)
+    for name, rep in (("paper warp", paper), ("snell warp", snell), ("snell warp, relaxation 1.5", relaxed)):
         for it in rep["iterations"][1:]:
             res["rows"].append(row(name, it["iteration"], it["accuracy"]))
     res["seconds"] = timings

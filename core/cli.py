@@ -427,6 +427,9 @@ def _add_correct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tolerance", type=float, metavar="M",
                    help="stop when the submerged DSM's mean absolute change is below M metres (default: the GSD)")
     p.add_argument("--step", type=int, default=16, metavar="PX", help="warp grid step in whole pixels (default 16)")
+    p.add_argument("--relaxation", type=float, default=1.0, metavar="W",
+                   help="over-relax the seabed update: DSM_k = DSM_k-1 + W*(matched - DSM_k-1); 1 (default) is the "
+                        "paper's plain iteration, 1.5 reached 1 GSD in one iteration on the benchmark blocks")
     p.add_argument("--dsm-source", choices=("embedded", "external"), default="embedded",
                    help="who builds each iteration's DSM (default embedded)")
     p.add_argument("--resume-with", metavar="DSM", help="the external DSM of the iteration the run waits for")
@@ -446,7 +449,7 @@ def _run_correct(args: argparse.Namespace) -> dict:
     settings = CorrectionSettings(water_level=args.water_level, ior=_ior_from(args), mode=args.mode,
                                   iterations=args.iterations, tolerance=args.tolerance, step=args.step,
                                   cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None,
-                                  dsm_source=args.dsm_source, threads=args.threads)
+                                  dsm_source=args.dsm_source, threads=args.threads, relaxation=args.relaxation)
     reference = load_dsm(args.reference, origin=block.origin) if args.reference else None
     rep = run_correction(block, args.out, settings, provisional_dsm=args.dsm, resume_with=args.resume_with,
                          reference=reference, progress=None if args.json else ProgressBar("correct"))

@@ -69,6 +69,7 @@ class CorrectionSettings:
     dsm_source: str = "embedded"
     threads: int | None = None
     jpeg_quality: int = 95
+    relaxation: float = 1.0              # 1: the paper's plain iteration; > 1 over-relaxes the seabed update
 
     def check(self) -> None:
         if self.mode not in MODES:
@@ -78,6 +79,8 @@ class CorrectionSettings:
             raise SettingsError(f"iterations must be at least 1, got {self.iterations}")
         if self.dsm_source not in ("embedded", "external"):
             raise SettingsError(f"DSM source must be 'embedded' or 'external', got {self.dsm_source!r}")
+        if not 0.5 <= self.relaxation <= 2.0:
+            raise SettingsError(f"relaxation {self.relaxation} must be between 0.5 and 2")
         if self.dsm_source == "external" and self.mode == "direct":
             raise SettingsError("direct mode matches the photos itself: it needs the embedded DSM source")
 
@@ -245,6 +248,9 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
                     new = res.raster
                     st["dsm"] = res.stats()
                     st["dsm_seconds"] = round(time.perf_counter() - t1, 2)
+                    if settings.relaxation != 1.0:
+                        new = _relaxed(new, prev, settings.water_level, settings.relaxation)
+                        _save_dsm(res.raster, block, os.path.join(dk, "dsm_matched.tif"))
             _save_dsm(new, block, os.path.join(dk, "dsm.tif"))
             st["change"] = surface_change(new, prev, settings.water_level)
             st["valid_share"] = float(new.valid.mean())
@@ -264,6 +270,20 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
     report["final_dsm"] = os.path.join(_iter_dir(out, report["iterations"][-1]["iteration"]), "dsm.tif")
     _write_json(os.path.join(out, "report.json"), report)
     return report
+
+
+def _relaxed(new: Raster, prev: Raster, water_level: float, omega: float) -> Raster:
+    """Over-relaxed update of the submerged cells: prev + ω·(new − prev), land left as matched.
+
+    The loop's error shrinks by a roughly constant factor per iteration, so ω > 1 reaches
+    the same fixed point in fewer iterations; the matched DSM is kept as dsm_matched.tif.
+    """
+    gx, gy = np.meshgrid(new.x_centres(), new.y_centres())
+    old = prev.sample(gx, gy)
+    wet = np.isfinite(old) & np.isfinite(new.data) & ((new.data < water_level) | (old < water_level))
+    data = new.data.copy()
+    data[wet] = old[wet] + omega * (new.data[wet] - old[wet])
+    return new.with_data(data)
 
 
 def _widen(z_range: tuple[float, float], prev: Raster) -> tuple[float, float]:

@@ -158,6 +158,8 @@ def test_correction_settings_are_checked():
         CorrectionSettings(0.0, 1.7).check()
     with pytest.raises(SettingsError, match="iterations"):
         CorrectionSettings(0.0, 1.34, iterations=0).check()
+    with pytest.raises(SettingsError, match="relaxation"):
+        CorrectionSettings(0.0, 1.34, relaxation=3.0).check()
     with pytest.raises(SettingsError, match="embedded"):
         CorrectionSettings(0.0, 1.34, "direct", dsm_source="external").check()
 

@@ -263,3 +263,13 @@ def test_correction_factor_and_report_on_the_rendered_block(sim_block, snell_run
     rmse = [ev["dsms"][f"iteration {k:02d}"]["raster"]["seabed"]["rmse"] for k in range(4)]
     assert rmse[3] < rmse[1] < rmse[0]
     assert (tmp_path / "report.html").stat().st_size > 20000
+
+
+def test_over_relaxation_reaches_one_gsd_in_one_iteration(sim_block, snell_run, tmp_path):
+    out, rep = snell_run
+    relaxed = run_correction(_block(sim_block), str(tmp_path / "relaxed"),
+                             CorrectionSettings(0.0, N, "snell", iterations=1, tolerance=0.0, relaxation=1.5),
+                             provisional_dsm=os.path.join(out, "iter_00", "dsm.tif"), reference=_truth(sim_block))
+    plain = rep["iterations"][1]["accuracy"]["seabed"]["rmse_gsd"]
+    assert relaxed["iterations"][1]["accuracy"]["seabed"]["rmse_gsd"] <= min(1.0, plain)
+    assert os.path.isfile(tmp_path / "relaxed" / "iter_01" / "dsm_matched.tif")
