@@ -149,7 +149,9 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
     if os.path.isfile(run_path):
         with open(run_path, encoding="utf-8") as fh:
             old = json.load(fh)
-        diff = sorted(k for k in set(fp) | set(old) if fp.get(k) != old.get(k))
+        # A setting a run from an older version did not record had its default then.
+        defaults = asdict(CorrectionSettings(settings.water_level, settings.ior))
+        diff = sorted(k for k in set(fp) | set(old) if fp.get(k) != old.get(k, defaults.get(k)))
         if diff:
             raise SettingsError(f"{out} holds a run with other settings ({', '.join(diff)}): "
                                 "use another --out, or delete it to start again")
