@@ -429,7 +429,8 @@ def _add_correct(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--step", type=int, default=16, metavar="PX", help="warp grid step in whole pixels (default 16)")
     p.add_argument("--relaxation", type=float, default=1.0, metavar="W",
                    help="over-relax the seabed update: DSM_k = DSM_k-1 + W*(matched - DSM_k-1); 1 (default) is the "
-                        "paper's plain iteration, 1.5 reached 1 GSD in one iteration on the benchmark blocks")
+                        "paper's plain iteration; 1.5 needed one or two iterations where 1 needs three on the "
+                        "benchmark blocks")
     p.add_argument("--dsm-source", choices=("embedded", "external"), default="embedded",
                    help="who builds each iteration's DSM (default embedded)")
     p.add_argument("--resume-with", metavar="DSM", help="the external DSM of the iteration the run waits for")
