@@ -63,6 +63,16 @@ def _collection(scene: bpy.types.Scene, name: str, parent: bpy.types.Collection 
     return coll
 
 
+def clear_collection(coll: bpy.types.Collection) -> None:
+    """Remove the collection's objects, and their data when nothing else uses it."""
+    for obj in list(coll.objects):
+        data = obj.data
+        bpy.data.objects.remove(obj)
+        if data is not None and data.users == 0:
+            {bpy.types.Mesh: bpy.data.meshes, bpy.types.Camera: bpy.data.cameras,
+             bpy.types.Curve: bpy.data.curves}.get(type(data), bpy.data.meshes).remove(data)
+
+
 def camera_to_blender(cam: Camera, data: bpy.types.Camera) -> None:
     """Lens, sensor and shift so that Blender's pinhole equals the camera (without its distortion)."""
     fx, fy = cam.focal
@@ -86,11 +96,7 @@ def pose_matrix(pose) -> mathutils.Matrix:
 def block_to_scene(scene: bpy.types.Scene, block: Block, backgrounds: dict[str, str]) -> bpy.types.Collection:
     """Camera objects (one per photo) in their collection; each shows its photo as background."""
     coll = _collection(scene, CAMERAS_COLLECTION)
-    for obj in list(coll.objects):
-        data = obj.data
-        bpy.data.objects.remove(obj)
-        if data is not None and data.users == 0:
-            bpy.data.cameras.remove(data)
+    clear_collection(coll)
     first = None
     for im in block.images:
         cam = block.camera_of(im)
@@ -296,11 +302,7 @@ def load_run(scene: bpy.types.Scene, report: dict, out_dir: str) -> None:
         k = int(it["iteration"])
         path = os.path.join(out_dir, f"iter_{k:02d}", "dsm.tif")
         coll = iteration_collection(scene, k)
-        for obj in list(coll.objects):
-            mesh = obj.data
-            bpy.data.objects.remove(obj)
-            if mesh is not None and mesh.users == 0:
-                bpy.data.meshes.remove(mesh)
+        clear_collection(coll)
         raster = load_raster(path, origin)
         obj = raster_to_mesh(raster, f"Seabed iteration {k:02d}", coll, s.max_vertices, path)
         obj["bathywarp_iteration"] = k
@@ -378,11 +380,7 @@ def profile_to_curves(scene: bpy.types.Scene, profile, exaggeration: float) -> l
     """Each sampled surface as a poly curve standing on the polyline: a curtain above the highest
     sample, the lowest sample at its foot, heights exaggerated ``exaggeration`` times."""
     coll = _collection(scene, SECTION_COLLECTION)
-    for obj in list(coll.objects):
-        data = obj.data
-        bpy.data.objects.remove(obj)
-        if data is not None and data.users == 0:
-            bpy.data.curves.remove(data)
+    clear_collection(coll)
     lines = dict(profile.heights)
     if profile.water_level is not None:
         lines["water level"] = np.full(len(profile.distance), profile.water_level)

@@ -5,6 +5,7 @@ problems with ``self.report`` (the message names the file and the problem); the 
 is left as it was when an operator fails.
 """
 
+import hashlib
 import os
 
 import bpy
@@ -69,7 +70,8 @@ def _backgrounds(block, context) -> dict[str, str]:
             out[im.name] = im.path
             continue
         os.makedirs(cache, exist_ok=True)
-        dst = os.path.join(cache, f"{abs(hash((im.path, os.path.getmtime(im.path)))):x}.jpg")
+        key = f"{os.path.abspath(im.path)}|{os.path.getmtime(im.path)}|{cam.params.tolist()}".encode()
+        dst = os.path.join(cache, hashlib.sha1(key).hexdigest() + ".jpg")
         if not os.path.isfile(dst):
             _, img = undistorted(cam, read_photo(im.path, cam))
             with atomic_path(dst, ".jpg") as tmp:
@@ -588,11 +590,4 @@ CLASSES = (BATHYWARP_OT_import_cameras, BATHYWARP_OT_import_dsm, BATHYWARP_OT_ad
            BATHYWARP_OT_accuracy_report)
 
 
-def register() -> None:
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister() -> None:
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -188,11 +188,4 @@ CLASSES = (BATHYWARP_PT_block, BATHYWARP_PT_dsm, BATHYWARP_PT_water, BATHYWARP_P
            BATHYWARP_PT_export)
 
 
-def register() -> None:
-    for cls in CLASSES:
-        bpy.utils.register_class(cls)
-
-
-def unregister() -> None:
-    for cls in reversed(CLASSES):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

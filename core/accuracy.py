@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .evaluate import error_stats
 from .raster import Raster
 
 
@@ -22,8 +23,8 @@ def compare_surfaces(dsm: Raster, reference: Raster, water_level: float, min_dep
         e = err[known & np.isfinite(err)]
         row = {"cells": int(e.size), "coverage": float(e.size / max(1, int(known.sum())))}
         if e.size:
-            row.update(rmse=float(np.sqrt(np.mean(e**2))), me=float(np.mean(e)),
-                       p95_abs=float(np.percentile(np.abs(e), 95)))
+            st = error_stats(e)
+            row.update(rmse=st["rmse"], me=st["me"], p95_abs=st["p95_abs"])
             if gsd:
                 row.update(rmse_gsd=row["rmse"] / gsd, me_gsd=row["me"] / gsd)
             if name == "seabed":

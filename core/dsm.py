@@ -24,6 +24,7 @@ from .errors import InputError, SettingsError
 from .intersect import intersect_lines
 from .matcher import (MatchSettings, Pair, ground_points, match_pair, rectify, rectifying_rotation,
                       select_pairs, triangulate_disparity)
+from .io_pointcloud import group_median
 from .photos import check_photo_size, read_gray
 from .progress import CancelCheck, Progress, check_cancel
 from .raster import Raster
@@ -109,20 +110,8 @@ def _cell_medians(points: NDArray[np.float64], grid: Raster) -> tuple[NDArray[np
     row = np.floor((grid.y0 - points[:, 1]) / grid.dy).astype(np.int64)
     rows, cols = grid.shape
     ok = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
-    idx, z = row[ok] * cols + col[ok], points[ok, 2]
-    return _group_median(idx, z)
-
-
-def _group_median(idx: NDArray[np.int64], z: NDArray) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
-    if idx.size == 0:
-        return idx, z.astype(np.float32)
-    order = np.lexsort((z, idx))
-    idx, z = idx[order], z[order]
-    starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
-    counts = np.diff(np.r_[starts, idx.size])
-    lo = starts + (counts - 1) // 2
-    hi = starts + counts // 2
-    return idx[starts], (0.5 * (z[lo] + z[hi])).astype(np.float32)
+    cells, med, _ = group_median(row[ok] * cols + col[ok], points[ok, 2])
+    return cells, med.astype(np.float32)
 
 
 def _local_median(data: NDArray[np.float64], scale: int) -> NDArray[np.float64]:
@@ -287,7 +276,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
     idx = np.concatenate([r[0] for r in results])
     z = np.concatenate([r[1] for r in results])
     n_points = int(sum(r[2] for r in results))
-    cells, med = _group_median(idx, z.astype(np.float64))
+    cells, med, _ = group_median(idx, z.astype(np.float64))
     data = np.full(grid.shape[0] * grid.shape[1], np.nan)
     data[cells] = med
     data = data.reshape(grid.shape)

@@ -174,16 +174,21 @@ def rasterise_median(points: ArrayLike, cell: float, bounds: tuple[float, float,
     c = np.floor((p[:, 0] - xmin) / cell).astype(np.int64)
     r = np.floor((ymax - p[:, 1]) / cell).astype(np.int64)
     ok = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)
-    idx, z = r[ok] * cols + c[ok], p[ok, 2]
+    cells, med, counts = group_median(r[ok] * cols + c[ok], p[ok, 2])
     out = np.full(rows * cols, np.nan)
-    if idx.size:
-        order = np.lexsort((z, idx))
-        idx, z = idx[order], z[order]
-        starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
-        counts = np.diff(np.r_[starts, idx.size])
-        lo = starts + (counts - 1) // 2
-        hi = starts + counts // 2
-        med = 0.5 * (z[lo] + z[hi])
-        keep = counts >= min_count
-        out[idx[starts[keep]]] = med[keep]
+    keep = counts >= min_count
+    out[cells[keep]] = med[keep]
     return Raster(out.reshape(rows, cols), xmin, ymax, cell, cell, crs=crs)
+
+
+def group_median(idx: NDArray[np.int64], z: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64]]:
+    """Median of ``z`` per distinct ``idx`` (one sort, no loop): (distinct idx, medians, counts)."""
+    if idx.size == 0:
+        return idx, np.zeros(0), np.zeros(0, dtype=np.int64)
+    order = np.lexsort((z, idx))
+    idx, z = idx[order], z[order]
+    starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
+    counts = np.diff(np.r_[starts, idx.size])
+    lo = starts + (counts - 1) // 2
+    hi = starts + counts // 2
+    return idx[starts], 0.5 * (z[lo] + z[hi]), counts
