@@ -220,9 +220,11 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
         z_lo = min(z_lo, z_w - (ior + 0.2) * max(0.0, z_w - z_lo))
     search = (z_lo - pad, z_hi + pad)
     z_mid = 0.5 * (z_lo + z_hi)
+    longest = max(max(block.camera_of(im).width, block.camera_of(im).height) for im in block.images)
+    scale = min(1.0, settings.max_side / longest)
     if grid is None:
         if cell is None:
-            cell = block.mean_gsd(z_mid)
+            cell = block.mean_gsd(z_mid) / scale       # about one cell per matched pixel
         if not cell > 0:
             raise SettingsError(f"DSM cell size {cell} must be positive")
         grid = dsm_grid(block, (z_lo, z_hi), cell)
@@ -243,6 +245,9 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
                 return cache[k]
         im = block.images[k]
         img = read_gray(im.path, block.camera_of(im))
+        if scale < 1.0:
+            # Low-pass to the matching scale (the maps sample the full-size photo).
+            img = cv2.GaussianBlur(img, (0, 0), 0.5 / scale)
         with lock:
             cache[k] = img
             while len(cache) > keep:
@@ -252,7 +257,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
     def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
         il, ir = block.images[pair.left], block.images[pair.right]
         depth = _rect_depth_range(block, pair, search)
-        rect = rectify(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose, depth)
+        rect = rectify(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose, depth, scale)
         if min(rect.size) < 16:
             return np.zeros(0, np.int64), np.zeros(0, np.float32), 0
         disp = match_pair(gray(pair.left), gray(pair.right), rect, depth, settings)

@@ -45,6 +45,7 @@ class MatchSettings:
     max_base_ratio: float = 1.0
     min_overlap: float = 0.3
     views_per_point: int = 3   # pairs wanted over each part of the ground
+    max_side: int = 2000       # photos larger than this (pixels, longer side) are matched at a reduced scale
     min_region: int = 400     # matched regions smaller than this (pixels) are dropped
 
 
@@ -62,44 +63,54 @@ def select_pairs(block: Block, z_ground: float, settings: MatchSettings = MatchS
     """Pairs chosen greedily to see every part of the ground by ``views_per_point`` pairs.
 
     Candidates need a baseline/distance ratio in [min, max] and an overlap of at least
-    ``min_overlap``. Ground samples on the plane Z = ``z_ground`` are counted as covered
-    by a pair when both photos see them; each pick maximises the samples it adds below
-    the target, weighted by the pair's precision (wider baselines triangulate better).
+    ``min_overlap``. Ground samples (a 24-column grid of each photo's footprint on the plane
+    Z = ``z_ground``) count as covered by a pair when both photos see them; each pick
+    maximises the samples it adds below the target, weighted by the pair's precision
+    (wider baselines triangulate better). Sparse index sets and a lazy greedy (gains only
+    shrink) keep this fast for blocks of hundreds of photos.
     """
+    import heapq
+
     ims = block.images
-    foot = [ground_points(block.camera_of(im), im.pose, z_ground, step=24) for im in ims]
+    foot = [ground_points(block.camera_of(im), im.pose, z_ground,
+                          step=max(2, max(block.camera_of(im).width, block.camera_of(im).height) // 24)) for im in ims]
     samples = np.concatenate(foot)
-    seen = np.zeros((len(ims), len(samples)), dtype=bool)
-    for k, im in enumerate(ims):
+    seen: list[NDArray[np.int64]] = []
+    for im, f in zip(ims, foot):
         cam = block.camera_of(im)
-        px = project(cam, im.pose, samples)
-        seen[k] = np.all(np.isfinite(px), axis=1) & (px[:, 0] >= 0) & (px[:, 0] <= cam.width) \
+        lo, hi = f[:, :2].min(axis=0), f[:, :2].max(axis=0)
+        near = np.flatnonzero(np.all((samples[:, :2] >= lo) & (samples[:, :2] <= hi), axis=1))
+        px = project(cam, im.pose, samples[near])
+        ok = np.all(np.isfinite(px), axis=1) & (px[:, 0] >= 0) & (px[:, 0] <= cam.width) \
             & (px[:, 1] >= 0) & (px[:, 1] <= cam.height)
+        seen.append(near[ok])
+    centres = block.centres
+    dist = 0.5 * (np.abs(centres[:, None, 2] - z_ground) + np.abs(centres[None, :, 2] - z_ground))
+    ratio = np.linalg.norm(centres[:, None] - centres[None], axis=2) / np.maximum(dist, 1e-9)
     cand: list[Pair] = []
-    for i in range(len(ims)):
-        for j in range(i + 1, len(ims)):
-            dist = 0.5 * (abs(ims[i].pose.centre[2] - z_ground) + abs(ims[j].pose.centre[2] - z_ground))
-            ratio = float(np.linalg.norm(ims[i].pose.centre - ims[j].pose.centre) / max(dist, 1e-9))
-            if not settings.min_base_ratio <= ratio <= settings.max_base_ratio:
-                continue
-            both = seen[i] & seen[j]
-            overlap = float(both.sum() / max(1, seen[i].sum()))
-            if overlap >= settings.min_overlap:
-                cand.append(Pair(i, j, ratio, overlap))
-    masks = [seen[p.left] & seen[p.right] for p in cand]
+    masks: list[NDArray[np.int64]] = []
+    for i, j in zip(*np.nonzero(np.triu((ratio >= settings.min_base_ratio) & (ratio <= settings.max_base_ratio), 1))):
+        both = np.intersect1d(seen[i], seen[j], assume_unique=True)
+        overlap = float(len(both) / max(1, len(seen[i])))
+        if overlap >= settings.min_overlap:
+            cand.append(Pair(int(i), int(j), float(ratio[i, j]), overlap))
+            masks.append(both)
     weight = [min(p.base_ratio, 0.6) / 0.6 for p in cand]
     count = np.zeros(len(samples), dtype=int)
+    floor = 0.02 * len(samples) / max(1, len(ims))
+    heap = [(-weight[k] * len(masks[k]), k) for k in range(len(cand))]
+    heapq.heapify(heap)
     chosen: list[Pair] = []
-    left = set(range(len(cand)))
-    while left:
-        need = count < settings.views_per_point
-        gains = {k: weight[k] * int(np.sum(masks[k] & need)) for k in left}
-        best = max(gains, key=lambda k: (gains[k], -k))
-        if gains[best] < 0.02 * len(samples) / max(1, len(ims)):
+    while heap:
+        _, k = heapq.heappop(heap)
+        gain = weight[k] * int(np.sum(count[masks[k]] < settings.views_per_point))
+        if heap and gain < -heap[0][0]:
+            heapq.heappush(heap, (-gain, k))          # stale: gains only shrink, look again later
+            continue
+        if gain < floor:
             break
-        chosen.append(cand[best])
-        count += masks[best]
-        left.discard(best)
+        chosen.append(cand[k])
+        count[masks[k]] += 1
     return chosen
 
 
@@ -145,8 +156,11 @@ def rectifying_rotation(pose_l: Pose, pose_r: Pose) -> NDArray[np.float64]:
 
 
 def rectify(cam_l: Camera, pose_l: Pose, cam_r: Camera, pose_r: Pose,
-            depth_range: tuple[float, float]) -> Rectification:
+            depth_range: tuple[float, float], scale: float = 1.0) -> Rectification:
     """Common rectification of two photos (the right photo lies along +x of the rectified frame).
+
+    ``scale`` < 1 matches at a reduced resolution (the rectified focal is scaled; the
+    maps still sample the full photos, which should then be low-pass filtered).
 
     The right photo's column offset makes the disparity zero at the middle of
     ``depth_range`` (rectified depths), and both images are cropped to the columns
@@ -154,7 +168,7 @@ def rectify(cam_l: Camera, pose_l: Pose, cam_r: Camera, pose_r: Pose,
     as many columns as its search is wide, so the search is centred on zero.
     """
     rot = rectifying_rotation(pose_l, pose_r)
-    focal = float(0.5 * (np.mean(cam_l.focal) + np.mean(cam_r.focal)))
+    focal = float(0.5 * (np.mean(cam_l.focal) + np.mean(cam_r.focal))) * scale
     base = float(np.linalg.norm(pose_r.centre - pose_l.centre))
     boxes = []
     for cam, pose in ((cam_l, pose_l), (cam_r, pose_r)):
@@ -169,7 +183,7 @@ def rectify(cam_l: Camera, pose_l: Pose, cam_r: Camera, pose_r: Pose,
     lo = max(boxes[0][0], boxes[1][0] + shift)             # shared columns in left-image coordinates
     hi = min(boxes[0][1], boxes[1][1] + shift)
     v_lo, v_hi = max(boxes[0][2], boxes[1][2]), min(boxes[0][3], boxes[1][3])
-    limit = MAX_RECT_SCALE * max(cam_l.width, cam_l.height, cam_r.width, cam_r.height)
+    limit = MAX_RECT_SCALE * scale * max(cam_l.width, cam_l.height, cam_r.width, cam_r.height)
     width = int(np.ceil(min(max(hi - lo, 0.0) + 2 * half, limit)))
     height = int(np.ceil(min(max(v_hi - v_lo, 0.0), limit)))
     cx_l = float(-0.5 * (lo + hi) + width / 2.0)

@@ -273,3 +273,15 @@ def test_over_relaxation_reaches_one_gsd_in_one_iteration(sim_block, snell_run, 
     plain = rep["iterations"][1]["accuracy"]["seabed"]["rmse_gsd"]
     assert relaxed["iterations"][1]["accuracy"]["seabed"]["rmse_gsd"] <= min(1.0, plain)
     assert os.path.isfile(tmp_path / "relaxed" / "iter_01" / "dsm_matched.tif")
+
+
+def test_large_photos_are_matched_at_a_reduced_scale(sim_block):
+    """Photos longer than max_side are matched at a lower resolution on a correspondingly coarser grid."""
+    from bathywarp.core.matcher import MatchSettings
+
+    b, truth = _block(sim_block, "photos_dry"), _truth(sim_block)
+    res = build_dsm(b, settings=MatchSettings(max_side=240))
+    assert res.raster.cell == pytest.approx(2.0 * b.mean_gsd(float(np.mean(res.raster.data[res.raster.valid]))),
+                                            rel=0.05)
+    acc = compare_surfaces(res.raster, truth, 0.0, gsd=res.raster.cell)
+    assert acc["seabed"]["rmse_gsd"] <= 0.6 and acc["land"]["rmse_gsd"] <= 0.6
