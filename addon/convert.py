@@ -15,7 +15,7 @@ import numpy as np
 
 from ..core.block import Block
 from ..core.camera import Camera
-from ..core.meshgrid import auto_stride, raster_mesh
+from ..core.meshgrid import GridMesh, auto_stride, raster_mesh
 from ..core.raster import Raster
 from ..core.viz import surface_colours
 
@@ -144,10 +144,8 @@ def load_raster(path: str, origin: np.ndarray) -> Raster:
     return _CACHE[key]
 
 
-def raster_to_mesh(raster: Raster, name: str, collection: bpy.types.Collection, max_vertices: int,
-                   raster_path: str) -> bpy.types.Object:
-    """A grid mesh object of the raster (nodata removed, decimated to ``max_vertices``)."""
-    grid = raster_mesh(raster, auto_stride(raster, max_vertices))
+def mesh_from_grid(name: str, grid: GridMesh) -> bpy.types.Mesh:
+    """A Blender mesh of a core grid mesh, filled with foreach_set (no per-vertex Python)."""
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(len(grid.vertices))
     mesh.vertices.foreach_set("co", grid.vertices.astype(np.float32).ravel())
@@ -156,7 +154,14 @@ def raster_to_mesh(raster: Raster, name: str, collection: bpy.types.Collection, 
     mesh.polygons.add(len(grid.quads))
     mesh.polygons.foreach_set("loop_start", (np.arange(len(grid.quads)) * 4).astype(np.int32))
     mesh.update(calc_edges=True)
-    obj = bpy.data.objects.new(name, mesh)
+    return mesh
+
+
+def raster_to_mesh(raster: Raster, name: str, collection: bpy.types.Collection, max_vertices: int,
+                   raster_path: str) -> bpy.types.Object:
+    """A grid mesh object of the raster (nodata removed, decimated to ``max_vertices``)."""
+    grid = raster_mesh(raster, auto_stride(raster, max_vertices))
+    obj = bpy.data.objects.new(name, mesh_from_grid(name, grid))
     obj["bathywarp_raster"] = raster_path
     obj["bathywarp_stride"] = grid.stride
     collection.objects.link(obj)

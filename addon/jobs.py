@@ -39,10 +39,6 @@ class Job:
         self._cancel.set()
 
     @property
-    def cancelling(self) -> bool:
-        return self._cancel.is_set()
-
-    @property
     def running(self) -> bool:
         return self.thread.is_alive()
 

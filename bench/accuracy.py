@@ -27,6 +27,7 @@ import time
 import numpy as np
 
 from bathywarp.core.accuracy import compare_surfaces
+from bathywarp.core.cf import apply_factor
 from bathywarp.core.cli import main as cli
 from bathywarp.core.dsm import build_dsm
 from bathywarp.core.imagecompare import fixed_point_offsets
@@ -96,7 +97,7 @@ def bench_block(block_dir: str, iterations: int) -> dict:
     provisional = os.path.join(runs, "snell", "iter_00", "dsm.tif")
     dsm0 = load_dsm(provisional)
     res["rows"].append(row("uncorrected", 0, compare_surfaces(dsm0, truth, zw, gsd=gsd)))
-    scaled = dsm0.with_data(np.where(dsm0.data < zw, zw - 1.34 * (zw - dsm0.data), dsm0.data))
+    scaled = apply_factor(dsm0, zw, 1.34)[0]
     res["rows"].append(row("depth x 1.34", 0, compare_surfaces(scaled, truth, zw, gsd=gsd)))
     for mode in ("paper", "direct"):
         t = time.perf_counter()

@@ -11,6 +11,7 @@ from .evaluate import against_cloud, against_raster, at_checkpoints
 from .io_geotiff import epsg_of
 from .loaders import load_dsm
 from .raster import Raster
+from .profile import render_profile, sample_profile
 from .references import iter_cloud
 from . import report_html as rh
 
@@ -133,15 +134,7 @@ def _write(path: str, res: dict, rasters: dict[str, Raster], cps, ref: Raster | 
         names = list(rasters)
         xmin, xmax, ymin, ymax = ref.extent
         line = [(xmin + 0.1 * (xmax - xmin), 0.5 * (ymin + ymax)), (xmax - 0.1 * (xmax - xmin), 0.5 * (ymin + ymax))]
-        from .profile import plot_profile, sample_profile
-        import tempfile
-
         prof = sample_profile({**{n: rasters[n] for n in names}, "reference": ref}, line, ref.cell, zw)
-        with tempfile.TemporaryDirectory() as tmp:
-            png = os.path.join(tmp, "section.png")
-            plot_profile(prof, png, title="Cross section through the middle of the reference (west to east)")
-            data = open(png, "rb").read()
-        import base64
-
-        sections.append(("Cross section", f"<img src='data:image/png;base64,{base64.b64encode(data).decode()}'>"))
+        img = render_profile(prof, title="Cross section through the middle of the reference (west to east)")
+        sections.append(("Cross section", f"<img src='{rh.png_data_uri(img)}'>"))
     rh.write_report(path, "Bathywarp accuracy report", sections, res)

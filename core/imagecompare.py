@@ -5,9 +5,13 @@ and the simulator's cameras against the core's projection.
 """
 from __future__ import annotations
 
+import os
+
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from .camera import backproject
 
 
 def patch_offsets(reference: NDArray, moving: NDArray, points: ArrayLike, points_moving: ArrayLike | None = None,
@@ -49,10 +53,6 @@ def fixed_point_offsets(block, warped_dir: str, dry_dir: str, truth, water_level
     submerged when its straight ray (the photo without water) meets the truth more than
     ``min_depth`` below the water. Patches touching black (uncovered) pixels are skipped.
     """
-    import os
-
-    from .camera import backproject
-
     out = []
     for im in block.images:
         cam = block.camera_of(im)

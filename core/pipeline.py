@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -29,7 +29,7 @@ from .block import Block, BlockImage
 from .dsm import build_dsm, estimate_z_range, extended
 from .errors import InputError, SettingsError
 from .io_colmap import write_colmap
-from .io_geotiff import read_geotiff, write_geotiff
+from .io_geotiff import write_geotiff
 from .io_metashape import write_metashape_xml
 from .loaders import load_dsm
 from .matcher import MatchSettings
@@ -83,13 +83,6 @@ class CorrectionSettings:
             raise SettingsError(f"relaxation {self.relaxation} must be between 0.5 and 2")
         if self.dsm_source == "external" and self.mode == "direct":
             raise SettingsError("direct mode matches the photos itself: it needs the embedded DSM source")
-
-
-@dataclass
-class RunState:
-    out: str
-    iterations: list[dict] = field(default_factory=list)
-    status: str = "running"
 
 
 def _fingerprint(block: Block, settings: CorrectionSettings, provisional: str | None) -> dict:
@@ -258,6 +251,7 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
             st["valid_share"] = float(new.valid.mean())
             st["seconds"] = round(time.perf_counter() - t0, 2)
             _write_json(stats_k, st)
+        # Read back what was written (float32 on disk): a fresh run and a resumed one continue identically.
         new = _load_local(os.path.join(dk, "dsm.tif"), block)
         if reference is not None:
             st["accuracy"] = compare_surfaces(new, reference, settings.water_level, gsd=gsd)
@@ -324,6 +318,3 @@ def read_report(out: str) -> dict:
     with open(path, encoding="utf-8") as fh:
         return json.load(fh)
 
-
-def dsm_of(out: str, k: int) -> Raster:
-    return read_geotiff(os.path.join(_iter_dir(out, k), "dsm.tif"))

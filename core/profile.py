@@ -85,7 +85,16 @@ def _ticks(lo: float, hi: float, n: int = 6) -> NDArray[np.float64]:
 
 def plot_profile(profile: Profile, path: str, title: str = "Cross section", size: tuple[int, int] = (1400, 700),
                  exaggeration: float = 1.0) -> None:
-    """Write the profile as a PNG line plot: one line per surface, the water line dashed, a legend."""
+    """Write the profile as a PNG line plot (see :func:`render_profile`)."""
+    img = render_profile(profile, title, size, exaggeration)
+    with atomic_path(path, ".png") as tmp:
+        if not cv2.imwrite(tmp, img):
+            raise OSError(f"{path}: could not write the plot")
+
+
+def render_profile(profile: Profile, title: str = "Cross section", size: tuple[int, int] = (1400, 700),
+                   exaggeration: float = 1.0) -> NDArray[np.uint8]:
+    """The profile as a BGR line plot: one line per surface, the water line dashed, a legend."""
     w, h = size
     left, right, top, bottom = 110, 30, 60, 80
     img = np.full((h, w, 3), 255, np.uint8)
@@ -143,6 +152,4 @@ def plot_profile(profile: Profile, path: str, title: str = "Cross section", size
         y = by + 20 + 24 * k
         cv2.line(img, (bx + 10, y - 5), (bx + 50, y - 5), colour, 3, cv2.LINE_AA)
         cv2.putText(img, name[:24], (bx + 60, y), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
-    with atomic_path(path, ".png") as tmp:
-        if not cv2.imwrite(tmp, img):
-            raise OSError(f"{path}: could not write the plot")
+    return img

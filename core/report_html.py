@@ -144,7 +144,7 @@ def error_map(dsm: Raster, reference: Raster, max_side: int = 900) -> tuple[str,
     return png_data_uri(img), hi
 
 
-def _table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
+def table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
     head = "".join(f"<th>{html.escape(title)}</th>" for _, title, _ in columns)
     body = []
     for r in rows:
@@ -170,5 +170,3 @@ def write_report(path: str, title: str, sections: list[tuple[str, str]], data: d
     with atomic_path(path.rsplit(".", 1)[0] + ".json", ".json") as tmp, open(tmp, "w", encoding="utf-8") as fh:
         json.dump(data, fh, indent=1, default=float)
 
-
-table = _table

@@ -12,7 +12,6 @@ alternating direction, nadir cameras with small random attitude noise.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -240,15 +239,3 @@ def make_survey(plan: FlightPlan, ior: float, land_height: float = 3.0, max_dept
     terrain = make_terrain(plan, block, land_height, max_depth)
     extent = footprint_extent(block, plan.water_level - max_depth - land_height, margin=0.15)
     return Survey(plan, terrain, block, n, extent)
-
-
-def terrain_from_json(d: dict) -> Terrain:
-    t = dict(d)
-    t["bumps"] = tuple(tuple(b) for b in t.get("bumps", ()))
-    t["ripple"] = tuple(t.get("ripple", (0.0, 1.0, 0.0)))
-    return Terrain(**t)
-
-
-def read_scene_json(path: str) -> dict:
-    with open(path, encoding="utf-8") as fh:
-        return json.load(fh)

@@ -26,7 +26,9 @@ import cv2
 import mathutils
 import numpy as np
 
+from ..addon.convert import mesh_from_grid
 from ..core.atomic import atomic_path
+from ..core.meshgrid import raster_mesh
 from ..core.camera import Camera
 from ..core.scene import Survey
 
@@ -42,34 +44,25 @@ class RenderSettings:
 
 
 def _terrain_mesh(survey: Survey, cells: int) -> bpy.types.Mesh:
+    """The analytic terrain as a grid mesh, ``cells`` vertices along the longer side."""
     xmin, xmax, ymin, ymax = survey.extent
     step = max(xmax - xmin, ymax - ymin) / cells
-    nx, ny = int(np.ceil((xmax - xmin) / step)) + 1, int(np.ceil((ymax - ymin) / step)) + 1
-    xs, ys = np.linspace(xmin, xmax, nx), np.linspace(ymin, ymax, ny)
-    gx, gy = np.meshgrid(xs, ys)
-    gz = survey.terrain.height(gx, gy)
-    verts = np.column_stack([gx.ravel(), gy.ravel(), gz.ravel()]).astype(np.float32)
-    idx = np.arange(nx * ny).reshape(ny, nx)
-    quads = np.stack([idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]], axis=-1).reshape(-1, 4)
-    mesh = bpy.data.meshes.new("bathywarp_sim_terrain")
-    mesh.vertices.add(len(verts))
-    mesh.vertices.foreach_set("co", verts.ravel())
-    mesh.loops.add(quads.size)
-    mesh.loops.foreach_set("vertex_index", quads.ravel().astype(np.int32))
-    mesh.polygons.add(len(quads))
-    mesh.polygons.foreach_set("loop_start", (np.arange(len(quads)) * 4).astype(np.int32))
-    mesh.polygons.foreach_set("use_smooth", np.zeros(len(quads), dtype=bool))
-    mesh.update(calc_edges=True)
+    mesh = mesh_from_grid("bathywarp_sim_terrain", raster_mesh(survey.terrain.raster(survey.extent, step)))
     mesh.validate()
     return mesh
 
 
-def _seabed_material(gsd: float, seed: int) -> bpy.types.Material:
-    mat = bpy.data.materials.new("bathywarp_sim_seabed")
+def _new_material(name: str) -> tuple[bpy.types.Material, bpy.types.NodeTree]:
+    """A material with an empty node tree."""
+    mat = bpy.data.materials.new(name)
     if bpy.app.version < (5, 0, 0):
         mat.use_nodes = True
-    nt = mat.node_tree
-    nt.nodes.clear()
+    mat.node_tree.nodes.clear()
+    return mat, mat.node_tree
+
+
+def _seabed_material(gsd: float, seed: int) -> bpy.types.Material:
+    mat, nt = _new_material("bathywarp_sim_seabed")
     coord = nt.nodes.new("ShaderNodeTexCoord")
     rng = np.random.default_rng(seed)
 
@@ -112,11 +105,7 @@ def _seabed_material(gsd: float, seed: int) -> bpy.types.Material:
 
 
 def _water_material(ior: float) -> bpy.types.Material:
-    mat = bpy.data.materials.new("bathywarp_sim_water")
-    if bpy.app.version < (5, 0, 0):
-        mat.use_nodes = True
-    nt = mat.node_tree
-    nt.nodes.clear()
+    mat, nt = _new_material("bathywarp_sim_water")
     bsdf = nt.nodes.new("ShaderNodeBsdfRefraction")
     bsdf.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
     bsdf.inputs["Roughness"].default_value = 0.0
