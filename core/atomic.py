@@ -11,7 +11,8 @@ import tempfile
 from typing import Iterator
 
 
-def _umask() -> int:
+def umask() -> int:
+    """The process's file mode creation mask (read without changing it)."""
     mask = os.umask(0)
     os.umask(mask)
     return mask
@@ -27,7 +28,7 @@ def atomic_path(path: str | os.PathLike[str], suffix: str = "") -> Iterator[str]
     os.close(fd)
     try:
         yield tmp
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, 0o666 & ~umask())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

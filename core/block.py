@@ -19,6 +19,18 @@ class BlockImage:
     camera_id: int
     pose: Pose
     path: str | None = None  # absolute path once the photos folder is known
+    rel: str | None = None   # the photo's path relative to the photos folder: outputs mirror it
+
+    @property
+    def output_name(self) -> str:
+        """Where this photo's derived files go, relative to an output folder (sub-folders kept)."""
+        for cand in (self.rel, self.name):
+            if cand:
+                norm = os.path.normpath(cand)
+                if not os.path.isabs(norm) and not norm.startswith(os.pardir) and \
+                        (self.path is None or os.path.normpath(self.path).endswith(norm)):
+                    return norm
+        return os.path.basename(self.path or self.name)
 
 
 @dataclass
@@ -34,9 +46,14 @@ class Block:
 
     def __post_init__(self) -> None:
         self.origin = np.asarray(self.origin, dtype=np.float64).reshape(3)
+        seen: set[str] = set()
         for im in self.images:
             if im.camera_id not in self.cameras:
                 raise InputError(self.source, f"image {im.name!r} refers to unknown camera {im.camera_id}")
+            if im.name in seen:
+                raise InputError(self.source, f"image name {im.name!r} appears more than once: every photo "
+                                 "needs its own name (rename the duplicates, or keep sub-folders in the names)")
+            seen.add(im.name)
 
     def camera_of(self, image: BlockImage) -> Camera:
         return self.cameras[image.camera_id]
@@ -64,7 +81,7 @@ class Block:
         resolved, missing = [], []
         by_stem: dict[str, str] | None = None
         for im in self.images:
-            path = os.path.join(folder, im.name)
+            path, rel = os.path.join(folder, im.name), im.name
             if not os.path.isfile(path):
                 if by_stem is None:
                     by_stem = {}
@@ -75,12 +92,16 @@ class Block:
                     missing.append(im.name)
                     path = None
                 else:
-                    path = os.path.join(folder, alt)
-            resolved.append(BlockImage(im.name, im.camera_id, im.pose, path))
+                    path, rel = os.path.join(folder, alt), alt
+            resolved.append(BlockImage(im.name, im.camera_id, im.pose, path, rel))
         if missing and require:
             shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
             raise InputError(folder, f"{len(missing)} of {len(self.images)} photos are missing: {shown}")
-        return Block(self.cameras, resolved, self.origin.copy(), self.crs, self.source, list(self.notes))
+        return self.with_images(resolved)
+
+    def with_images(self, images: list[BlockImage]) -> "Block":
+        """The same block (cameras, origin, CRS, source, notes) with other images."""
+        return Block(self.cameras, images, self.origin.copy(), self.crs, self.source, list(self.notes))
 
     def mean_gsd(self, ground_z: float = 0.0) -> float:
         """Mean ground sample distance (m/px) at height ``ground_z`` for near-nadir photos."""

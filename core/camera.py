@@ -50,6 +50,9 @@ class Camera:
             raise SettingsError(f"camera parameters contain NaN or inf: {params.tolist()}")
         # Validate the parameter count by building the pycolmap camera once.
         _ = self.colmap
+        fx, fy = self.focal
+        if not (fx > 0 and fy > 0):
+            raise SettingsError(f"camera focal length ({fx:g}, {fy:g}) px is not positive")
 
     @cached_property
     def colmap(self) -> pycolmap.Camera:

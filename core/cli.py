@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import textwrap
 from typing import Callable
 
-from .errors import BathywarpError
+from .errors import BathywarpError, describe, is_user_fault
+from .limits import DEFAULT_MAX_CELLS, DEFAULT_MAX_PIXELS
 
 PROG = "bathywarp"
 
@@ -264,6 +266,20 @@ def _add_block_flags(p: argparse.ArgumentParser, dsm: str | None = "required") -
                        help="provisional DSM (GeoTIFF, ASCII grid, PLY, XYZ); default: matched from the photos")
 
 
+def _add_limits(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("size limits (checked before anything is decoded)")
+    g.add_argument("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, metavar="N",
+                   help=f"most pixels a photo or camera may have (default {DEFAULT_MAX_PIXELS:,})")
+    g.add_argument("--max-cells", type=int, default=DEFAULT_MAX_CELLS, metavar="N",
+                   help=f"most cells a DSM or rasterised cloud may have (default {DEFAULT_MAX_CELLS:,})")
+
+
+def _load_dsm(path: str, args: argparse.Namespace, origin=None):
+    from .loaders import load_dsm
+
+    return load_dsm(path, origin=origin, max_cells=getattr(args, "max_cells", DEFAULT_MAX_CELLS))
+
+
 def _add_water(p: argparse.ArgumentParser, required: bool = True) -> None:
     p.add_argument("--water-level", type=float, required=required, metavar="Z",
                    help="height of the water surface, in the block's coordinates")
@@ -276,12 +292,24 @@ def _add_matching(p: argparse.ArgumentParser) -> None:
     g.add_argument("--z-range", type=float, nargs=2, metavar=("ZMIN", "ZMAX"),
                    help="heights the ground spans (default: estimated from feature matches)")
     g.add_argument("--threads", type=int, metavar="N", help="worker threads (default: up to 4)")
+    _add_limits(p)
 
 
 def _block_from(args: argparse.Namespace):
     from .loaders import load_cameras
 
     return load_cameras(args.cameras, args.images)
+
+
+def _check_out(args: argparse.Namespace, block, out: str | None, flag: str = "--out", **more: str | None) -> None:
+    """Refuse an output that is, or lies inside, one of this verb's inputs (real paths compared)."""
+    from .outputs import check_output
+
+    inputs = {"--images": getattr(args, "images", None), "--cameras": block.source if block else None,
+              "--dsm": getattr(args, "dsm", None) if isinstance(getattr(args, "dsm", None), str) else None,
+              "--reference": getattr(args, "reference", None), "--checkpoints": getattr(args, "checkpoints", None),
+              "--resume-with": getattr(args, "resume_with", None), **more}
+    check_output(out, inputs, flag)
 
 
 def _add_warp(sub: argparse._SubParsersAction) -> None:
@@ -313,7 +341,9 @@ def _add_warp(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--step", type=int, default=16, metavar="PX", help="grid step in whole pixels (default 16)")
     p.add_argument("--jpeg-quality", type=int, default=95, metavar="Q", help="quality of warped JPEGs (default 95)")
     p.add_argument("--threads", type=int, metavar="N", help="photos warped at once (default: up to 4)")
-    p.add_argument("--out", required=True, metavar="DIR", help="folder for the warped photos (created)")
+    _add_limits(p)
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="folder for the warped photos (created; never the photos folder or inside it)")
     p.add_argument("--json", action="store_true", help="print the per-photo statistics as JSON on the last line")
     p.set_defaults(func=_run_warp)
 
@@ -321,18 +351,27 @@ def _add_warp(sub: argparse._SubParsersAction) -> None:
 def _run_warp(args: argparse.Namespace) -> dict:
     import os
 
-    from .loaders import load_dsm
     from .photowarp import WarpSettings, warp_block
+    from .pipeline import check_block, check_overlap, check_threads
     from .progress import ProgressBar
     from .raycast import RaycastGrid
+    from .runlock import FolderLock
     from .surface import WaterSurface
 
-    block = _block_from(args)
+    settings = WarpSettings(args.mode, args.step, args.jpeg_quality)
+    settings.check()
+    check_threads(args.threads)
     n = _ior_from(args)
-    dsm = load_dsm(args.dsm, origin=block.origin)
-    stats = warp_block(block, RaycastGrid(dsm), WaterSurface.horizontal(args.water_level), n, args.out,
-                       os.path.join(args.out, ".bathywarp"), WarpSettings(args.mode, args.step, args.jpeg_quality),
-                       threads=args.threads, progress=None if args.json else ProgressBar("warp"))
+    surface = WaterSurface.horizontal(args.water_level)
+    block = _block_from(args)
+    settings.check(block)
+    check_block(block, args.water_level, args.max_pixels)
+    _check_out(args, block, args.out)
+    dsm = _load_dsm(args.dsm, args, block.origin)
+    check_overlap(dsm, block, args.dsm)
+    with FolderLock(args.out):
+        stats = warp_block(block, RaycastGrid(dsm), surface, n, args.out, os.path.join(args.out, ".bathywarp"),
+                           settings, threads=args.threads, progress=None if args.json else ProgressBar("warp"))
     no_dsm = sum(s["no_dsm"] for s in stats)
     if not args.json:
         moved = sum(1 for s in stats if not s["copied"])
@@ -376,7 +415,14 @@ def _run_dsm(args: argparse.Namespace) -> dict:
     from .progress import ProgressBar
     from .surface import WaterSurface
 
+    from .pipeline import check_block, check_threads
+
+    check_threads(args.threads)
+    if args.cell is not None and not args.cell > 0:
+        raise BathywarpError(f"--cell {args.cell} must be a positive number of metres")
     block = _block_from(args)
+    check_block(block, args.water_level if args.water_level is not None else -1e300, args.max_pixels)
+    _check_out(args, block, args.out)
     surface = n = None
     if args.refraction:
         if args.water_level is None:
@@ -435,6 +481,9 @@ def _add_correct(sub: argparse._SubParsersAction) -> None:
                    help="who builds each iteration's DSM (default embedded)")
     p.add_argument("--resume-with", metavar="DSM", help="the external DSM of the iteration the run waits for")
     p.add_argument("--reference", metavar="FILE", help="a true surface to report each iteration's accuracy against")
+    p.add_argument("--keep-going", action="store_true",
+                   help="run every iteration even when the loop diverges (the submerged change grows twice in a "
+                        "row, or the DSM loses half its cells); by default it stops and keeps the best iteration")
     _add_matching(p)
     p.add_argument("--out", required=True, metavar="DIR", help="run folder (created; rerun to resume)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on the last line")
@@ -442,20 +491,30 @@ def _add_correct(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_correct(args: argparse.Namespace) -> dict:
-    from .loaders import load_dsm
-    from .pipeline import CorrectionSettings, run_correction
+    from .pipeline import CorrectionSettings, run_correction, validate
     from .progress import ProgressBar
 
-    block = _block_from(args)
     settings = CorrectionSettings(water_level=args.water_level, ior=_ior_from(args), mode=args.mode,
                                   iterations=args.iterations, tolerance=args.tolerance, step=args.step,
                                   cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None,
-                                  dsm_source=args.dsm_source, threads=args.threads, relaxation=args.relaxation)
-    reference = load_dsm(args.reference, origin=block.origin) if args.reference else None
+                                  dsm_source=args.dsm_source, threads=args.threads, relaxation=args.relaxation,
+                                  stop_on_divergence=not args.keep_going)
+    settings.check()
+    block = _block_from(args)
+    validate(block, settings, {"--dsm": args.dsm, "--resume-with": args.resume_with, "--reference": args.reference},
+             args.max_pixels, args.max_cells)
+    _check_out(args, block, args.out)
+    reference = _load_dsm(args.reference, args, block.origin) if args.reference else None
     rep = run_correction(block, args.out, settings, provisional_dsm=args.dsm, resume_with=args.resume_with,
-                         reference=reference, progress=None if args.json else ProgressBar("correct"))
+                         reference=reference, progress=None if args.json else ProgressBar("correct"),
+                         max_pixels=args.max_pixels, max_cells=args.max_cells)
     if not args.json:
         print(format_report(rep))
+    if rep.get("diverged"):
+        print(f"{PROG} correct: warning: the loop diverged; the final DSM is iteration {rep['best_iteration']}'s "
+              f"({rep['final_dsm']})", file=sys.stderr)
+    for note in rep.get("notes", []):
+        print(f"{PROG} correct: note: {note}", file=sys.stderr)
     return rep
 
 
@@ -522,6 +581,9 @@ def _run_calibrate(args: argparse.Namespace) -> dict:
     from .loaders import load_dsm
 
     origin = np.array(args.origin) if args.origin else None
+    if args.apply:
+        _check_out(args, None, args.apply, "--apply")
+        _check_out(args, None, os.path.splitext(args.apply)[0] + "_depth.tif", "--apply")
     dsm = load_dsm(args.dsm, origin=origin)
     cps = read_checkpoints(args.checkpoints, origin)
     zw = args.water_level - (origin[2] if origin is not None else 0.0)
@@ -594,6 +656,11 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 def _run_evaluate(args: argparse.Namespace) -> dict:
     from .evaluation_report import evaluate_all
 
+    if args.report:
+        extra = {f"--dsm {d}": d for d in args.dsm}
+        _check_out(args, None, args.report, "--report", **{"--run": args.run, "--reference-cloud": args.reference_cloud,
+                                                          **extra})
+        _check_out(args, None, os.path.splitext(args.report)[0] + ".json", "--report", **{"--run": args.run, **extra})
     res = evaluate_all(args.dsm, args.run, args.checkpoints, args.reference, args.reference_cloud, args.water_level,
                        args.report, allow_crs_mismatch=args.allow_crs_mismatch)
     if not args.json:
@@ -695,21 +762,80 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, prog: str = PROG) -> int:
-    """Run one verb; returns the exit status (0 ok, 2 unusable input or settings)."""
+    """Run one verb; returns the exit status.
+
+    0: done. 2: the input, a setting, the disk or the system refused (one line on
+    stderr naming the file and the cause). 1: a bug in Bathywarp (one line asking
+    for a report; the traceback goes to a log file in the output folder). 130:
+    interrupted (Ctrl-C or SIGTERM); finished work is kept and a rerun resumes.
+    """
     parser = build_parser(prog)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    try:
-        result = args.func(args)
-    except BathywarpError as exc:
-        print(f"{prog} {args.verb}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{prog} {args.verb}: interrupted; finished work is kept", file=sys.stderr)
-        return 130
+    with _sigterm_as_interrupt():
+        try:
+            result = args.func(args)
+        except KeyboardInterrupt:
+            print(f"{prog} {args.verb}: interrupted; finished work is kept and a rerun resumes", file=sys.stderr)
+            return 130
+        except Exception as exc:  # the last line of defence: one line, never a bare traceback
+            if is_user_fault(exc):
+                print(f"{prog} {args.verb}: error: {describe(exc)}", file=sys.stderr)
+                return 2
+            log = _write_crash_log(args, exc)
+            print(f"{prog} {args.verb}: internal error ({type(exc).__name__}: {describe(exc)}); this is a bug in "
+                  f"Bathywarp, please report it with the log {log}", file=sys.stderr)
+            return 1
     if getattr(args, "json", False):
         print(json.dumps(result, sort_keys=True))
     sys.stdout.flush()
     return 0
+
+
+def _write_crash_log(args: argparse.Namespace, exc: BaseException) -> str:
+    """Write the traceback and the command line into the output folder (or the temp folder); returns its path."""
+    import datetime
+    import tempfile
+    import traceback
+
+    from .. import __version__
+
+    out = next((getattr(args, k) for k in ("out", "report", "apply", "run") if getattr(args, k, None)), None)
+    folder = out if out and os.path.isdir(out) else (os.path.dirname(os.path.abspath(out)) if out else "")
+    if not folder or not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+        folder = tempfile.gettempdir()
+    stamp = datetime.datetime.now().strftime("%Y%m%dT%H%M%S")
+    path = os.path.join(folder, f"bathywarp-error-{args.verb}-{stamp}.log")
+    try:
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write(f"bathywarp {__version__}, python {sys.version.split()[0]}\n")
+            fh.write("command: " + " ".join(sys.argv) + "\n")
+            fh.write(f"arguments: {vars(args)!r}\n\n")
+            fh.write("".join(traceback.format_exception(type(exc), exc, exc.__traceback__)))
+    except OSError:
+        return "(no log: the folder is not writable)"
+    return path
+
+
+class _sigterm_as_interrupt:
+    """While a verb runs from the main thread, SIGTERM stops it like Ctrl-C: temporaries are removed."""
+
+    def __enter__(self) -> "_sigterm_as_interrupt":
+        import signal
+        import threading
+
+        self._old = None
+        if threading.current_thread() is threading.main_thread() and hasattr(signal, "SIGTERM"):
+            if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
+                def handler(signum, frame):
+                    raise KeyboardInterrupt
+                self._old = signal.signal(signal.SIGTERM, handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)

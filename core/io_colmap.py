@@ -15,6 +15,7 @@ import pycolmap
 
 from .block import Block, BlockImage
 from .camera import Camera, Pose
+from .atomic import umask
 from .errors import BathywarpError, InputError
 
 GEOREF_FILE = "bathywarp_georef.json"
@@ -92,6 +93,7 @@ def write_colmap(block: Block, path: str | os.PathLike[str], binary: bool = True
         (rec.write_binary if binary else rec.write_text)(tmp)
         with open(os.path.join(tmp, GEOREF_FILE), "w", encoding="utf-8") as fh:
             json.dump({"origin": block.origin.tolist(), "crs": block.crs}, fh, indent=1)
+        os.chmod(tmp, 0o777 & ~umask())           # mkdtemp makes 0700; a model folder is an ordinary folder
         if os.path.isdir(path):
             shutil.rmtree(path)
         os.replace(tmp, path)

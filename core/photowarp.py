@@ -9,6 +9,7 @@ resumes with nothing lost.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -21,11 +22,13 @@ import numpy as np
 
 from .atomic import atomic_path
 from .block import Block, BlockImage
-from .errors import InputError
+from .errors import BathywarpError, InputError, SettingsError, is_user_fault
 from .jpeg_meta import metadata_segments, with_metadata
 from .photos import decode_photo
+from .outputs import check_not_inputs
 from .progress import CancelCheck, Progress, check_cancel
 from .raycast import RaycastGrid
+from .runlock import clean_temporaries
 from .surface import WaterSurface
 from .warp import forward_map, invert_map, warp_image
 
@@ -35,6 +38,26 @@ class WarpSettings:
     mode: str = "snell"
     step: int = 16
     jpeg_quality: int = 95
+
+    def check(self, block: Block | None = None) -> None:
+        """Refuse settings the warp cannot use; with ``block``, also a grid too coarse for its photos."""
+        if self.mode not in ("paper", "snell"):
+            raise SettingsError(f"warp mode must be 'paper' or 'snell', got {self.mode!r}")
+        if int(self.step) != self.step or self.step < 2:
+            raise SettingsError(f"--step {self.step} must be a whole number of pixels, at least 2")
+        if not 1 <= int(self.jpeg_quality) <= 100:
+            raise SettingsError(f"--jpeg-quality {self.jpeg_quality} must be between 1 and 100")
+        if block is not None and block.cameras:
+            smallest = min(min(c.width, c.height) for c in block.cameras.values())
+            most = max(2, smallest // MIN_GRID_NODES)
+            if self.step > most:
+                raise SettingsError(f"--step {self.step} px leaves fewer than {MIN_GRID_NODES} grid nodes across "
+                                    f"the smallest photo side ({smallest} px): the warp would be too coarse to "
+                                    f"follow the seabed; use at most {most} (default 16)")
+
+
+#: The warp grid needs at least this many nodes across a photo's short side.
+MIN_GRID_NODES = 8
 
 
 def _encode(image: np.ndarray, ext: str, quality: int) -> bytes:
@@ -62,6 +85,17 @@ def warp_photo(block: Block, image: BlockImage, dsm: RaycastGrid, surface: Water
     if image.path is None:
         raise InputError(block.source, f"no photo file for image {image.name!r}")
     ext = os.path.splitext(image.path)[1].lower()
+    try:
+        return _warp_photo(block, image, camera, dsm, surface, ior, out_path, settings, ext, t0)
+    except Exception as exc:
+        if is_user_fault(exc) and not isinstance(exc, (BathywarpError, OSError)):
+            raise InputError(image.path, f"cannot be warped: {exc}") from exc
+        raise
+
+
+def _warp_photo(block: Block, image: BlockImage, camera, dsm: RaycastGrid, surface: WaterSurface, ior: float,
+                out_path: str, settings: WarpSettings, ext: str, t0: float) -> dict:
+    assert image.path is not None
     with ThreadPoolExecutor(max_workers=1) as reader:
         # Decode while the map is computed (OpenCV releases the GIL): the warp costs little more
         # than reading and writing the photo.
@@ -90,31 +124,83 @@ def warp_photo(block: Block, image: BlockImage, dsm: RaycastGrid, surface: Water
     return stats
 
 
-def warp_block(block: Block, dsm: RaycastGrid, surface: WaterSurface, ior: float, out_dir: str,
-               stats_dir: str, settings: WarpSettings = WarpSettings(), threads: int | None = None,
-               progress: Progress | None = None, cancelled: CancelCheck | None = None) -> list[dict]:
-    """Warp every photo of the block into ``out_dir`` (same names); finished photos are skipped."""
-    surface.check_cameras_above(block.centres, block.names)
-    os.makedirs(out_dir, exist_ok=True)
-    os.makedirs(stats_dir, exist_ok=True)
-    jobs, results = [], {}
+def warp_key(block: Block, image: BlockImage, dsm: RaycastGrid, surface: WaterSurface, ior: float,
+             settings: WarpSettings, dsm_digest: str) -> str:
+    """A digest of everything one warped photo depends on: a resumed photo must match it."""
+    cam = block.camera_of(image)
+    parts = {"settings": [settings.mode, int(settings.step), int(settings.jpeg_quality)], "ior": float(ior),
+             "surface": [*map(float, surface.normal), float(surface.offset)], "dsm": dsm_digest,
+             "camera": [cam.model, cam.width, cam.height, *map(float, cam.params)],
+             "pose": [float(v) for v in (*image.pose.rotation.ravel(), *image.pose.centre)],
+             "photo": photo_signature(image.path) if image.path else None}
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode("utf-8")).hexdigest()[:32]
+
+
+def photo_signature(path: str) -> list:
+    """A photo's identity that survives moving or copying it: its size and a digest of its first 64 KiB."""
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+        size = os.fstat(fh.fileno()).st_size
+    return [size, hashlib.sha256(head).hexdigest()[:24]]
+
+
+def raster_digest(dsm: RaycastGrid) -> str:
+    """A digest of the DSM a warp casts its rays onto (values and georeference)."""
+    r = dsm.raster
+    h = hashlib.sha256(np.ascontiguousarray(r.data, dtype=np.float64).tobytes())
+    h.update(np.array([r.x0, r.y0, r.dx, r.dy], dtype=np.float64).tobytes())
+    return h.hexdigest()[:32]
+
+
+def output_paths(block: Block, out_dir: str, stats_dir: str) -> list[tuple[str, str]]:
+    """(photo, statistics) paths of every image: sub-folders mirrored, clashes and inputs refused."""
+    paths, seen = [], {}
     for im in block.images:
         if im.path is None:
             raise InputError(block.source, f"no photo file for image {im.name!r}")
-        name = os.path.basename(im.path)
-        out = os.path.join(out_dir, name)
-        meta = os.path.join(stats_dir, name + ".json")
+        rel = im.output_name
+        key = os.path.normcase(rel)
+        if key in seen:
+            raise InputError(im.path, f"photos {seen[key]!r} and {im.name!r} would both be written as {rel!r}")
+        seen[key] = im.name
+        paths.append((os.path.join(out_dir, rel), os.path.join(stats_dir, rel + ".json")))
+    check_not_inputs([p for p, _ in paths], [im.path for im in block.images if im.path], "the warped photo")
+    return paths
+
+
+def warp_block(block: Block, dsm: RaycastGrid, surface: WaterSurface, ior: float, out_dir: str,
+               stats_dir: str, settings: WarpSettings = WarpSettings(), threads: int | None = None,
+               progress: Progress | None = None, cancelled: CancelCheck | None = None) -> list[dict]:
+    """Warp every photo of the block into ``out_dir`` (sub-folders mirrored); finished photos are skipped.
+
+    A finished photo is kept only when it was warped with the same settings, DSM,
+    water surface, camera and source photo; otherwise the run is refused.
+    """
+    settings.check(block)
+    surface.check_cameras_above(block.centres, block.names)
+    paths = output_paths(block, out_dir, stats_dir)
+    digest = raster_digest(dsm)
+    jobs, results = [], {}
+    for im, (out, meta) in zip(block.images, paths):
+        key = warp_key(block, im, dsm, surface, ior, settings, digest)
         if os.path.isfile(out) and os.path.isfile(meta):
             with open(meta, encoding="utf-8") as fh:
-                results[im.name] = json.load(fh)
+                old = json.load(fh)
+            if old.get("key", key) != key:
+                raise SettingsError(f"{out_dir} holds {im.output_name} warped with other settings, another DSM "
+                                    "or another photo: use another output folder, or delete it to start again")
+            results[im.name] = old
         else:
-            jobs.append((im, out, meta))
+            jobs.append((im, out, meta, key))
+    for folder in sorted({os.path.dirname(p) for pair in paths for p in pair}):
+        os.makedirs(folder, exist_ok=True)
+        clean_temporaries(folder)
     total, done = len(block.images), len(results)
     if progress is not None and done:
         progress(done, total, "resumed")
 
-    def one(im: BlockImage, out: str, meta: str) -> dict:
-        st = warp_photo(block, im, dsm, surface, ior, out, settings)
+    def one(im: BlockImage, out: str, meta: str, key: str) -> dict:
+        st = {**warp_photo(block, im, dsm, surface, ior, out, settings), "key": key}
         with atomic_path(meta, ".json") as tmp, open(tmp, "w", encoding="utf-8") as fh:
             json.dump(st, fh)
         return st
@@ -125,8 +211,8 @@ def warp_block(block: Block, dsm: RaycastGrid, surface: WaterSurface, ior: float
     with ThreadPoolExecutor(max_workers=workers) as pool:
         while queue or pending:
             while queue and len(pending) < 2 * workers and not (cancelled is not None and cancelled()):
-                im, out, meta = queue.pop(0)
-                pending[pool.submit(one, im, out, meta)] = im
+                im, out, meta, key = queue.pop(0)
+                pending[pool.submit(one, im, out, meta, key)] = im
             if not pending:
                 break
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .errors import SettingsError
 from .raster import Raster, bilinear
 
 HIT, MISS, LEFT_GRID, NODATA = 0, 1, 2, 3
@@ -65,7 +66,7 @@ class RaycastGrid:
         data = raster.data
         valid = np.isfinite(data)
         if not valid.any():
-            raise ValueError("DSM has no valid cell")
+            raise SettingsError("the DSM has no valid cell to cast rays onto")
         self.zmin = float(np.min(data[valid]))
         self.zmax = float(np.max(data[valid]))
         # Highest surface value reachable from each cell's bilinear patch: 3x3 max, nodata = +inf.
