@@ -57,7 +57,7 @@ class WarpSettings:
 
 
 #: The warp grid needs at least this many nodes across a photo's short side.
-MIN_GRID_NODES = 8
+MIN_GRID_NODES = 4
 
 
 def _encode(image: np.ndarray, ext: str, quality: int) -> bytes:
