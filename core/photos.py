@@ -1,7 +1,9 @@
-"""Photo files: reading with clear errors, size checks against the camera, grey conversion."""
+"""Photo files: reading with clear errors, size checks (camera, pixel cap) before decoding, grey conversion."""
 from __future__ import annotations
 
 import os
+import struct
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -9,70 +11,169 @@ from numpy.typing import NDArray
 
 from .camera import Camera
 from .errors import InputError
+from .limits import DEFAULT_MAX_PIXELS, check_pixels
 
 PHOTO_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp")
 
 
-def read_photo(path: str, camera: Camera | None = None) -> NDArray:
-    """The photo as stored (8- or 16-bit, grey or BGR[A]); checked against ``camera``'s size."""
+_Read = Callable[[int, int], bytes]
+"""``read(offset, n)``: up to ``n`` bytes of a file from ``offset`` (fewer at its end)."""
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_TIFF_MAGIC = {b"II*\x00": ("<", False), b"MM\x00*": (">", False), b"II+\x00": ("<", True), b"MM\x00+": (">", True)}
+_TIFF_WIDTH, _TIFF_LENGTH = 256, 257
+_TIFF_INTS = {3: "H", 4: "I", 16: "Q"}     # SHORT, LONG, LONG8
+_MAX_TIFF_ENTRIES = 4096                  # tags are sorted: the size comes among the first few
+
+
+def read_photo(path: str, camera: Camera | None = None, max_pixels: int = DEFAULT_MAX_PIXELS) -> NDArray:
+    """The photo as stored (8- or 16-bit, grey or BGR[A]); checked against ``camera``'s size and ``max_pixels``."""
     if not os.path.isfile(path):
         raise InputError(path, "photo does not exist")
-    return decode_photo(np.fromfile(path, dtype=np.uint8), path, camera)
+    return decode_photo(np.fromfile(path, dtype=np.uint8), path, camera, max_pixels)
 
 
-def decode_photo(data: bytes | NDArray[np.uint8], path: str, camera: Camera | None = None) -> NDArray:
-    """Decode a photo's file contents (``path`` names it in errors); checked against ``camera``."""
+def decode_photo(data: bytes | NDArray[np.uint8], path: str, camera: Camera | None = None,
+                 max_pixels: int = DEFAULT_MAX_PIXELS) -> NDArray:
+    """Decode a photo's file contents (``path`` names it in errors); checked against ``camera`` and ``max_pixels``.
+
+    The size in the header (PNG, JPEG, TIFF, BMP) is checked before decoding, so an
+    image bomb is refused without its pixels ever being allocated; other formats are
+    checked once decoded.
+    """
     buf = np.frombuffer(data, dtype=np.uint8) if isinstance(data, bytes) else data
+    size = header_size(buf)
+    if size is not None:
+        _check_size(path, size, camera, max_pixels)
     image = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
     if image is None:
         raise InputError(path, "photo cannot be decoded (not an image, or truncated)")
-    if camera is not None:
-        h, w = image.shape[:2]
-        if (w, h) != (camera.width, camera.height):
-            raise InputError(path, f"photo is {w}x{h} but its camera is {camera.width}x{camera.height}: "
-                             "wrong photos folder, or photos resized after calibration")
+    h, w = image.shape[:2]
+    _check_size(path, (w, h), camera, max_pixels)
     return image
 
 
+def _check_size(path: str, size: tuple[int, int], camera: Camera | None, max_pixels: int) -> None:
+    """Raise when a ``size`` = (width, height) photo does not fit its camera or exceeds ``max_pixels``."""
+    w, h = size
+    if camera is not None and (w, h) != (camera.width, camera.height):
+        raise InputError(path, f"photo is {w}x{h} but its camera is {camera.width}x{camera.height}: "
+                         "wrong photos folder, or photos resized after calibration")
+    check_pixels(path, w, h, max_pixels, "photo")
+
+
+def header_size(data: bytes | NDArray[np.uint8]) -> tuple[int, int] | None:
+    """(width, height) from the header of a PNG, JPEG, TIFF (BigTIFF too) or BMP held in memory; None otherwise."""
+    view = memoryview(data if isinstance(data, bytes) else np.ascontiguousarray(data, dtype=np.uint8)).cast("B")
+    found = _parse_header(lambda offset, n: bytes(view[offset:offset + n]))
+    return None if found is None else found[1:]
+
+
+def image_size(path: str) -> tuple[int, int] | None:
+    """(width, height) from the header of a PNG, JPEG, TIFF (BigTIFF too) or BMP file; None otherwise."""
+    found = _file_header(path)
+    return None if found is None else found[1:]
+
+
 def photo_size(path: str) -> tuple[int, int] | None:
-    """(width, height) from a PNG or JPEG header without decoding; None for other formats."""
-    import struct
+    """(width, height) from a PNG or JPEG header without decoding; None for other formats (see :func:`image_size`)."""
+    found = _file_header(path)
+    return found[1:] if found is not None and found[0] in ("png", "jpeg") else None
+
+
+def _file_header(path: str) -> tuple[str, int, int] | None:
+    def read(offset: int, n: int) -> bytes:
+        fh.seek(offset)
+        return fh.read(n)
 
     try:
         with open(path, "rb") as fh:
-            head = fh.read(26)
-            if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-                return struct.unpack(">II", head[16:24])
-            if head[:2] != b"\xff\xd8":
-                return None
-            fh.seek(2)
-            while True:
-                marker = fh.read(2)
-                if len(marker) < 2 or marker[0] != 0xFF:
-                    return None
-                if marker[1] in (0xD8, 0x01) or 0xD0 <= marker[1] <= 0xD7:
-                    continue
-                length = struct.unpack(">H", fh.read(2))[0]
-                if 0xC0 <= marker[1] <= 0xCF and marker[1] not in (0xC4, 0xC8, 0xCC):
-                    h, w = struct.unpack(">HH", fh.read(5)[1:5])
-                    return w, h
-                fh.seek(length - 2, 1)
-    except (OSError, struct.error):
+            return _parse_header(read)
+    except OSError:
         return None
 
 
-def check_photo_size(path: str, camera: Camera) -> None:
+def _parse_header(read: _Read) -> tuple[str, int, int] | None:
+    """(format, width, height) from the first bytes of an image; None when unknown, damaged or size 0."""
+    try:
+        head = read(0, 32)
+        if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR":
+            found = ("png", *struct.unpack(">II", head[16:24]))
+        elif head[:2] == b"\xff\xd8":
+            found = _jpeg_size(read)
+        elif head[:4] in _TIFF_MAGIC:
+            found = _tiff_size(read, head)
+        elif head[:2] == b"BM":
+            found = _bmp_size(head)
+        else:
+            return None
+    except (struct.error, ValueError):
+        return None
+    return found if found is not None and found[1] > 0 and found[2] > 0 else None
+
+
+def _jpeg_size(read: _Read) -> tuple[str, int, int] | None:
+    """Size from the first start-of-frame marker, walking the segments from the SOI."""
+    pos = 2
+    while True:
+        marker = read(pos, 2)
+        if len(marker) < 2 or marker[0] != 0xFF:
+            return None
+        if marker[1] == 0xFF:                 # fill byte
+            pos += 1
+            continue
+        pos += 2
+        if marker[1] in (0xD8, 0x01) or 0xD0 <= marker[1] <= 0xD7:
+            continue
+        segment = read(pos, 7)
+        length = struct.unpack(">H", segment[:2])[0]
+        if 0xC0 <= marker[1] <= 0xCF and marker[1] not in (0xC4, 0xC8, 0xCC):
+            h, w = struct.unpack(">HH", segment[3:7])
+            return "jpeg", w, h
+        if length < 2:
+            return None
+        pos += length
+
+
+def _tiff_size(read: _Read, head: bytes) -> tuple[str, int, int] | None:
+    """ImageWidth and ImageLength of the first IFD (classic TIFF or BigTIFF, either byte order)."""
+    order, big = _TIFF_MAGIC[head[:4]]
+    count_fmt, entry_size, value_size = ("Q", 20, 8) if big else ("H", 12, 4)
+    ifd = struct.unpack(order + ("Q" if big else "I"), head[8:16] if big else head[4:8])[0]
+    count_size = struct.calcsize(count_fmt)
+    count = struct.unpack(order + count_fmt, read(ifd, count_size))[0]
+    table = read(ifd + count_size, min(count, _MAX_TIFF_ENTRIES) * entry_size)
+    size: dict[int, int] = {}
+    for k in range(len(table) // entry_size):
+        entry = table[k * entry_size:(k + 1) * entry_size]
+        tag, kind = struct.unpack(order + "HH", entry[:4])
+        if tag in (_TIFF_WIDTH, _TIFF_LENGTH) and kind in _TIFF_INTS:
+            fmt = _TIFF_INTS[kind]
+            value = entry[entry_size - value_size:][:struct.calcsize(fmt)]
+            size[tag] = struct.unpack(order + fmt, value)[0]
+        if len(size) == 2:
+            return "tiff", size[_TIFF_WIDTH], size[_TIFF_LENGTH]
+    return None
+
+
+def _bmp_size(head: bytes) -> tuple[str, int, int]:
+    """Size from the DIB header (BITMAPCOREHEADER or any later one; a negative height is top-down)."""
+    if struct.unpack("<I", head[14:18])[0] == 12:
+        w, h = struct.unpack("<HH", head[18:22])
+    else:
+        w, h = struct.unpack("<ii", head[18:26])
+    return "bmp", w, abs(h)
+
+
+def check_photo_size(path: str, camera: Camera, max_pixels: int = DEFAULT_MAX_PIXELS) -> None:
     """Raise like :func:`read_photo` when the photo's size differs from its camera's (header only when possible)."""
     if not os.path.isfile(path):
         raise InputError(path, "photo does not exist")
-    size = photo_size(path)
+    size = image_size(path)
     if size is None:
-        read_photo(path, camera)
+        read_photo(path, camera, max_pixels)
         return
-    w, h = size
-    if (w, h) != (camera.width, camera.height):
-        raise InputError(path, f"photo is {w}x{h} but its camera is {camera.width}x{camera.height}: "
-                         "wrong photos folder, or photos resized after calibration")
+    _check_size(path, size, camera, max_pixels)
 
 
 def to_gray8(image: NDArray) -> NDArray[np.uint8]:
@@ -86,8 +187,9 @@ def to_gray8(image: NDArray) -> NDArray[np.uint8]:
     return image
 
 
-def read_gray(path: str, camera: Camera | None = None) -> NDArray[np.uint8]:
-    return to_gray8(read_photo(path, camera))
+def read_gray(path: str, camera: Camera | None = None, max_pixels: int = DEFAULT_MAX_PIXELS) -> NDArray[np.uint8]:
+    """:func:`read_photo` as 8-bit grey."""
+    return to_gray8(read_photo(path, camera, max_pixels))
 
 
 def undistorted(camera: Camera, image: NDArray) -> tuple[Camera, NDArray]:
