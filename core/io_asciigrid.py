@@ -1,60 +1,45 @@
 """ESRI ASCII grids (``.asc``): header, then rows from north to south."""
 from __future__ import annotations
 
+import itertools
 import os
+from typing import Iterable, Iterator
 
 import numpy as np
 
 from .atomic import atomic_path
 from .errors import InputError
+from .limits import DEFAULT_MAX_CELLS, check_cells
 from .raster import Raster
 
 _REQUIRED = ("ncols", "nrows", "cellsize")
 _HEADER_KEYS = {"ncols", "nrows", "xllcorner", "yllcorner", "xllcenter", "yllcenter", "cellsize", "nodata_value"}
 
 
-def read_ascii_grid(path: str | os.PathLike[str]) -> Raster:
-    """Read an ESRI ASCII grid; ``xllcenter``/``yllcenter`` are shifted to corner form."""
+def read_ascii_grid(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELLS) -> Raster:
+    """Read an ESRI ASCII grid; ``xllcenter``/``yllcenter`` are shifted to corner form.
+
+    The header's size is checked against ``max_cells`` before any value is read.
+    """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise InputError(path, "ASCII grid does not exist")
-    header: dict[str, float] = {}
     with open(path, encoding="ascii", errors="replace") as fh:
-        lines = fh.readlines()
-    n = 0
-    for n, line in enumerate(lines):
-        parts = line.split()
-        if not parts:
-            continue
-        key = parts[0].lower()
-        if key in _HEADER_KEYS and len(parts) == 2:
-            try:
-                header[key] = float(parts[1])
-            except ValueError:
-                raise InputError(path, f"line {n + 1}: header value {parts[1]!r} is not a number") from None
+        header, first, lineno = _read_header(fh, path)
+        for key in _REQUIRED:
+            if key not in header:
+                raise InputError(path, f"not an ESRI ASCII grid: header '{key}' is missing")
+        cols, rows, cell = int(header["ncols"]), int(header["nrows"]), header["cellsize"]
+        if cols <= 0 or rows <= 0 or not cell > 0:
+            raise InputError(path, f"bad grid size {cols}x{rows} or cell size {cell}")
+        check_cells(path, cols, rows, max_cells, "ASCII grid")
+        if "xllcorner" in header and "yllcorner" in header:
+            x0, yll = header["xllcorner"], header["yllcorner"]
+        elif "xllcenter" in header and "yllcenter" in header:
+            x0, yll = header["xllcenter"] - 0.5 * cell, header["yllcenter"] - 0.5 * cell
         else:
-            break
-    else:
-        n = len(lines)
-    for key in _REQUIRED:
-        if key not in header:
-            raise InputError(path, f"not an ESRI ASCII grid: header '{key}' is missing")
-    cols, rows, cell = int(header["ncols"]), int(header["nrows"]), header["cellsize"]
-    if cols <= 0 or rows <= 0 or not cell > 0:
-        raise InputError(path, f"bad grid size {cols}x{rows} or cell size {cell}")
-    if "xllcorner" in header and "yllcorner" in header:
-        x0, yll = header["xllcorner"], header["yllcorner"]
-    elif "xllcenter" in header and "yllcenter" in header:
-        x0, yll = header["xllcenter"] - 0.5 * cell, header["yllcenter"] - 0.5 * cell
-    else:
-        raise InputError(path, "header needs xllcorner/yllcorner or xllcenter/yllcenter")
-    values = []
-    for k, line in enumerate(lines[n:], start=n + 1):
-        for tok in line.split():
-            try:
-                values.append(float(tok))
-            except ValueError:
-                raise InputError(path, f"line {k}: {tok!r} is not a number") from None
+            raise InputError(path, "header needs xllcorner/yllcorner or xllcenter/yllcenter")
+        values = _read_values(path, itertools.chain([first], fh), lineno)
     if len(values) != rows * cols:
         raise InputError(path, f"expected {rows * cols} values ({rows} rows x {cols} cols), found {len(values)}"
                          + (" (truncated?)" if len(values) < rows * cols else ""))
@@ -63,6 +48,36 @@ def read_ascii_grid(path: str | os.PathLike[str]) -> Raster:
     if nodata is None and not np.all(np.isfinite(data)):
         raise InputError(path, "grid contains NaN or inf and declares no NODATA_value")
     return Raster(data, x0, yll + rows * cell, cell, cell, nodata=nodata)
+
+
+def _read_header(lines: Iterator[str], path: str) -> tuple[dict[str, float], str, int]:
+    """The header keys, the first line after them ('' at the end of the file) and its line number."""
+    header: dict[str, float] = {}
+    lineno = 0
+    for lineno, line in enumerate(lines, start=1):
+        parts = line.split()
+        if not parts:
+            continue
+        key = parts[0].lower()
+        if key not in _HEADER_KEYS or len(parts) != 2:
+            return header, line, lineno
+        try:
+            header[key] = float(parts[1])
+        except ValueError:
+            raise InputError(path, f"line {lineno}: header value {parts[1]!r} is not a number") from None
+    return header, "", lineno + 1
+
+
+def _read_values(path: str, lines: Iterable[str], lineno: int) -> list[float]:
+    """Every number of ``lines`` (the first one being line ``lineno``), naming the line of a bad one."""
+    values: list[float] = []
+    for k, line in enumerate(lines, start=lineno):
+        for tok in line.split():
+            try:
+                values.append(float(tok))
+            except ValueError:
+                raise InputError(path, f"line {k}: {tok!r} is not a number") from None
+    return values
 
 
 def write_ascii_grid(raster: Raster, path: str | os.PathLike[str], nodata: float = -9999.0) -> None:

@@ -17,6 +17,7 @@ import tifffile
 
 from .atomic import atomic_path
 from .errors import InputError
+from .limits import DEFAULT_MAX_CELLS, check_cells
 from .raster import Raster
 
 _TAG_SCALE, _TAG_TIEPOINT, _TAG_TRANSFORM, _TAG_GEOKEYS, _TAG_NODATA = 33550, 33922, 34264, 34735, 42113
@@ -47,8 +48,12 @@ def epsg_of(crs: str | None) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def read_geotiff(path: str | os.PathLike[str]) -> Raster:
-    """Read band 1 of a GeoTIFF as a :class:`Raster`; raise naming the file on any problem."""
+def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELLS) -> Raster:
+    """Read band 1 of a GeoTIFF as a :class:`Raster`; raise naming the file on any problem.
+
+    The size declared in the header is checked against ``max_cells`` before anything
+    is decoded; of a multi-band file only band 1 is kept, read strip by strip.
+    """
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise InputError(path, "GeoTIFF does not exist")
@@ -56,16 +61,11 @@ def read_geotiff(path: str | os.PathLike[str]) -> Raster:
         with tifffile.TiffFile(path) as tif:
             page = tif.pages[0]
             tags = {t.code: t.value for t in page.tags.values()}
-            data = page.asarray()
+            data = _band1(path, page, max_cells)
+    except InputError:
+        raise
     except Exception as exc:  # tifffile raises many types on damaged files
         raise InputError(path, f"not a readable TIFF (truncated or damaged: {exc})") from None
-    if data.ndim == 3:
-        if data.shape[-1] in (1, 2, 3, 4) and data.shape[0] > 4:
-            data = data[..., 0]
-        else:
-            data = data[0]
-    if data.ndim != 2:
-        raise InputError(path, f"expected a single-band raster, got shape {data.shape}")
     if data.dtype.kind not in "fiu":
         raise InputError(path, f"unsupported sample type {data.dtype}")
     keys = _geokeys(tags)
@@ -113,6 +113,30 @@ def read_geotiff(path: str | os.PathLike[str]) -> Raster:
     if not np.isfinite(values).any():
         raise InputError(path, "raster has no valid cell (all nodata)")
     return Raster(values, x0, y0, dx, dy, crs=crs, nodata=nodata)
+
+
+def _band1(path: str, page: tifffile.TiffPage, max_cells: int) -> np.ndarray:
+    """Band 1 of ``page`` as a (rows, cols) array, refused before decoding when over ``max_cells``."""
+    separate, depth, rows, cols, contig = page.shaped
+    check_cells(path, cols, rows, max_cells, "raster")
+    if depth != 1:
+        raise InputError(path, f"expected a single-band raster, got shape {page.shape}")
+    if separate * contig == 1:
+        return page.asarray().reshape(rows, cols)
+    chunk = page.chunks
+    check_cells(path, chunk[1] if len(chunk) > 1 else cols, chunk[0], max_cells, "one strip or tile",
+                bands=contig)
+    out = np.empty((rows, cols), dtype=page.dtype)
+
+    def keep_band1(decoded: tuple) -> None:
+        segment, (s, _d, y, x, _c), shape = decoded
+        if s == 0:
+            out[y:y + shape[1], x:x + shape[2]] = (page.nodata if segment is None
+                                                    else segment[0, :rows - y, :cols - x, 0])
+
+    for _ in page.segments(func=keep_band1, sort=True):
+        pass
+    return out
 
 
 def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "float32",
