@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import InputError
+from .limits import DEFAULT_MAX_CELLS, check_cells
 from .raster import Raster
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
@@ -150,27 +151,65 @@ def read_points(path: str | os.PathLike[str]) -> NDArray[np.float64]:
     return read_ply(path) if os.fspath(path).lower().endswith(".ply") else read_xyz(path)
 
 
+def auto_cell(points: ArrayLike, source: str | os.PathLike[str] | None = None) -> float:
+    """A cell size holding about four points: twice the mean spacing over the points' bounding box.
+
+    Refused (:class:`InputError` naming ``source``) when the points do not cover an area:
+    all in one spot, or on a line (narrower across than one such cell), where the
+    density gives no cell size and the grid would explode.
+    """
+    xy = np.asarray(points, dtype=np.float64).reshape(-1, 3)[:, :2]
+    span = np.ptp(xy, axis=0) if xy.size else np.zeros(2)
+    n = xy.shape[0]
+    if n >= 3 and span[0] * span[1] > 0:
+        cell = float(np.sqrt(span[0] * span[1] / n) * 2.0)
+        if _width(xy) >= cell:
+            return cell
+    where = "in one spot" if not span.any() else "on a line"
+    raise InputError(source, f"the {n} points span {span[0]:.6g} x {span[1]:.6g} m and lie {where}: "
+                             "no cell size follows from their density; pass one (--cell)")
+
+
+def _width(xy: NDArray[np.float64]) -> float:
+    """Width of the points across their main direction (of a uniform band with the same spread)."""
+    spread = np.linalg.eigvalsh(np.cov(xy, rowvar=False))[0]
+    return float(np.sqrt(12.0 * max(spread, 0.0)))
+
+
+def grid_bounds(points: NDArray[np.float64], cell: float) -> tuple[float, float, int, int]:
+    """(xmin, ymax, cols, rows): the points' extent snapped to multiples of ``cell``."""
+    xmin = np.floor(points[:, 0].min() / cell) * cell
+    ymax = np.ceil(points[:, 1].max() / cell) * cell
+    if ymax == points[:, 1].max():
+        ymax += cell
+    return xmin, ymax, _count(points[:, 0].max() - xmin, cell), _count(ymax - points[:, 1].min(), cell)
+
+
+def _count(extent: float, cell: float) -> int:
+    """Cells of size ``cell`` needed from 0 to ``extent`` inclusive (capped, never overflowing)."""
+    return int(min(np.floor(extent / cell), 1e18)) + 1
+
+
 def rasterise_median(points: ArrayLike, cell: float, bounds: tuple[float, float, int, int] | None = None,
-                     crs: str | None = None, min_count: int = 1) -> Raster:
+                     crs: str | None = None, min_count: int = 1, max_cells: int = DEFAULT_MAX_CELLS,
+                     source: str | os.PathLike[str] | None = None) -> Raster:
     """Grid points into cells of ``cell`` metres, each cell the median of its points' z.
 
     ``bounds`` = (xmin, ymax, cols, rows); by default the points' extent snapped to
     multiples of ``cell``. Cells with fewer than ``min_count`` points are nodata.
+    A grid of more than ``max_cells`` cells is refused before it is allocated, with an
+    :class:`InputError` naming ``source`` (the points' file).
     Vectorised: one sort, no loop over cells.
     """
+    if not (cell > 0 and np.isfinite(cell)):
+        raise InputError(source, f"cell size {cell} is not a positive number")
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     p = p[np.all(np.isfinite(p), axis=1)]
     if p.shape[0] == 0:
         raise ValueError("no finite points to rasterise")
-    if bounds is None:
-        xmin = np.floor(p[:, 0].min() / cell) * cell
-        ymax = np.ceil(p[:, 1].max() / cell) * cell
-        if ymax == p[:, 1].max():
-            ymax += cell
-        cols = int(np.floor((p[:, 0].max() - xmin) / cell)) + 1
-        rows = int(np.floor((ymax - p[:, 1].min()) / cell)) + 1
-    else:
-        xmin, ymax, cols, rows = bounds
+    xmin, ymax, cols, rows = grid_bounds(p, cell) if bounds is None else bounds
+    check_cells(source, cols, rows, max_cells, f"the grid at cell size {cell:g} m",
+                advice="pass a larger cell size (--cell)")
     c = np.floor((p[:, 0] - xmin) / cell).astype(np.int64)
     r = np.floor((ymax - p[:, 1]) / cell).astype(np.int64)
     ok = (c >= 0) & (c < cols) & (r >= 0) & (r < rows)

@@ -11,7 +11,8 @@ from .io_asciigrid import read_ascii_grid
 from .io_colmap import is_colmap_model, read_colmap
 from .io_geotiff import read_geotiff
 from .io_metashape import is_metashape_xml, read_metashape_xml
-from .io_pointcloud import rasterise_median, read_points
+from .io_pointcloud import auto_cell, rasterise_median, read_points
+from .limits import DEFAULT_MAX_CELLS
 from .raster import Raster
 
 DSM_SUFFIXES = (".tif", ".tiff", ".asc", ".ply", ".xyz", ".txt", ".csv")
@@ -40,28 +41,26 @@ def load_cameras(path: str | os.PathLike[str], photos: str | os.PathLike[str] | 
     return block.with_photos(photos) if photos is not None else block
 
 
-def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np.ndarray | None = None) -> Raster:
+def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np.ndarray | None = None,
+             max_cells: int = DEFAULT_MAX_CELLS) -> Raster:
     """A GeoTIFF, ESRI ASCII grid, or point cloud (PLY / XYZ) rasterised by per-cell median.
 
-    ``cell`` is the cell size for point clouds (default: from the point density).
+    ``cell`` is the cell size for point clouds (default: from the point density, see
+    :func:`~bathywarp.core.io_pointcloud.auto_cell`). A raster or grid of more than
+    ``max_cells`` cells is refused before it is allocated.
     ``origin`` (x0, y0, z0), when given, is subtracted: the raster comes back in the
     block's local frame.
     """
     path = os.fspath(path)
     low = path.lower()
     if low.endswith((".tif", ".tiff")):
-        raster = read_geotiff(path)
+        raster = read_geotiff(path, max_cells)
     elif low.endswith(".asc"):
-        raster = read_ascii_grid(path)
+        raster = read_ascii_grid(path, max_cells)
     elif low.endswith((".ply", ".xyz", ".txt", ".csv")):
         pts = read_points(path)
-        if cell is None:
-            span = np.ptp(pts[:, :2], axis=0)
-            area = max(float(span[0] * span[1]), 1e-12)
-            cell = float(np.sqrt(area / pts.shape[0]) * 2.0)
-        if not cell > 0:
-            raise InputError(path, f"cell size {cell} is not positive")
-        raster = rasterise_median(pts, cell)
+        raster = rasterise_median(pts, auto_cell(pts, path) if cell is None else cell, max_cells=max_cells,
+                                  source=path)
     elif not os.path.exists(path):
         raise InputError(path, "DSM file does not exist")
     else:
