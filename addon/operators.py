@@ -15,11 +15,10 @@ from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 from ..core.errors import BathywarpError, Cancelled
 from . import convert
 from .jobs import CURRENT, Job
+from .safety import fail, guarded
 
 
-def _fail(op: bpy.types.Operator, exc: BaseException) -> set[str]:
-    op.report({"ERROR"}, str(exc) if isinstance(exc, BathywarpError) else f"{type(exc).__name__}: {exc}")
-    return {"CANCELLED"}
+_fail = fail
 
 
 class BATHYWARP_OT_import_cameras(bpy.types.Operator):
@@ -32,6 +31,7 @@ class BATHYWARP_OT_import_cameras(bpy.types.Operator):
     cameras: StringProperty(name="Cameras", description="COLMAP model folder or Metashape XML (default: the panel's)")
     photos: StringProperty(name="Photos", description="Photos folder (default: the panel's)")
 
+    @guarded
     def execute(self, context):
         s = context.scene.bathywarp
         if self.cameras:
@@ -90,6 +90,7 @@ class BATHYWARP_OT_import_dsm(bpy.types.Operator):
     filepath: StringProperty(name="DSM", subtype="FILE_PATH")
     max_vertices: IntProperty(name="Max vertices", default=0, min=0, description="0: the panel's setting")
 
+    @guarded
     def execute(self, context):
         s = context.scene.bathywarp
         if self.filepath:
@@ -103,16 +104,12 @@ class BATHYWARP_OT_import_dsm(bpy.types.Operator):
             return _fail(self, exc)
         block = convert.current_block(s)
         if block is not None:
-            from ..core.matcher import ground_points
+            from ..core.pipeline import check_overlap
 
-            xmin, xmax, ymin, ymax = raster.extent
-            pts = np.concatenate([ground_points(block.camera_of(im), im.pose, float(np.nanmedian(raster.data)), 64)
-                                  for im in block.images])
-            inside = (pts[:, 0] >= xmin) & (pts[:, 0] <= xmax) & (pts[:, 1] >= ymin) & (pts[:, 1] <= ymax)
-            if not inside.any():
-                self.report({"ERROR"}, f"{path}: the DSM does not overlap the photos' footprints "
-                            "(another coordinate system, or the block's origin not applied?)")
-                return {"CANCELLED"}
+            try:
+                check_overlap(raster, block, path)
+            except BathywarpError as exc:
+                return _fail(self, exc)
         if s.dsm_object is not None and s.dsm_object.name in bpy.data.objects:
             old = s.dsm_object
             mesh = old.data
@@ -137,6 +134,7 @@ class BATHYWARP_OT_add_water_plane(bpy.types.Operator):
 
     use_active: bpy.props.BoolProperty(name="Use active object", default=False)
 
+    @guarded
     def execute(self, context):
         s = context.scene.bathywarp
         if self.use_active:
@@ -179,6 +177,7 @@ class BATHYWARP_OT_set_water_level(bpy.types.Operator):
     checkpoints: StringProperty(name="Check points", subtype="FILE_PATH")
     point_id: StringProperty(name="Check point id")
 
+    @guarded
     def execute(self, context):
         s = context.scene.bathywarp
         if self.source == "VALUE":
@@ -232,22 +231,24 @@ class BATHYWARP_OT_run_correction(bpy.types.Operator):
             block = convert.load_block(s) if s.cameras_path else None
         if block is None:
             raise BathywarpError("import the cameras and photos first")
+        from ..core.pipeline import run_correction, validate
+
         settings = convert.correction_settings(context.scene)
-        settings.check()
         out = convert.abspath(s.out_dir)
         if not out:
             raise BathywarpError("choose a run folder (save the .blend first for a relative one)")
         dsm = convert.abspath(s.dsm_path) or None
         resume = convert.abspath(s.resume_with) or None
         ref = convert.abspath(s.reference_path)
+        validate(block, settings, {"--dsm": dsm, "--resume-with": resume, "--reference": ref or None})
         reference = convert.load_raster(ref, convert.block_origin(s)) if ref else None
-        from ..core.pipeline import run_correction
 
         def work(progress, cancelled):
             return run_correction(block, out, settings, provisional_dsm=dsm, resume_with=resume,
                                   reference=reference, progress=progress, cancelled=cancelled)
         return work, out
 
+    @guarded
     def execute(self, context):
         """Blocking run: for scripts and background mode."""
         try:
@@ -257,6 +258,7 @@ class BATHYWARP_OT_run_correction(bpy.types.Operator):
             return _fail(self, exc)
         return self._finish(context, report, out)
 
+    @guarded
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
@@ -300,8 +302,6 @@ class BATHYWARP_OT_run_correction(bpy.types.Operator):
             s.status = "cancelled; run again to resume"
             return {"CANCELLED"}
         if job.error is not None:
-            if not isinstance(job.error, BathywarpError):
-                print(job.trace)
             s.status = "failed"
             return _fail(self, job.error)
         return self._finish(context, job.result, self._out)
@@ -320,7 +320,13 @@ class BATHYWARP_OT_run_correction(bpy.types.Operator):
         convert.load_run(context.scene, report, out)
         s.status = report["status"]
         s.progress = 100.0
-        self.report({"INFO"}, f"correction {report['status']}")
+        if report.get("diverged"):
+            self.report({"WARNING"}, f"correction {report['status']}; the final DSM is iteration "
+                        f"{report['best_iteration']}'s")
+        else:
+            self.report({"INFO"}, f"correction {report['status']}")
+        for note in report.get("notes", []):
+            self.report({"WARNING"}, note)
         return {"FINISHED"}
 
 
@@ -330,6 +336,7 @@ class BATHYWARP_OT_cancel_correction(bpy.types.Operator):
     bl_idname = "bathywarp.cancel_correction"
     bl_label = "Cancel"
 
+    @guarded
     def execute(self, context):
         job = CURRENT["job"]
         if job is None or not job.running:
@@ -349,6 +356,7 @@ class BATHYWARP_OT_load_run(bpy.types.Operator):
 
     out_dir: StringProperty(name="Run folder", subtype="DIR_PATH")
 
+    @guarded
     def execute(self, context):
         from ..core.pipeline import read_report
 
@@ -374,6 +382,7 @@ class BATHYWARP_OT_show_iteration(bpy.types.Operator):
 
     iteration: IntProperty(name="Iteration", min=0)
 
+    @guarded
     def execute(self, context):
         s = context.scene.bathywarp
         known = [it.iteration for it in s.iterations_done]
@@ -394,6 +403,7 @@ class BATHYWARP_OT_cross_section(bpy.types.Operator):
     png: StringProperty(name="PNG", subtype="FILE_PATH", description="Default: the panel's")
     csv: StringProperty(name="CSV", subtype="FILE_PATH", description="Default: beside the PNG")
 
+    @guarded
     def execute(self, context):
         from ..core.profile import plot_profile, sample_profile, write_profile_csv
 
@@ -436,6 +446,7 @@ class BATHYWARP_OT_export(bpy.types.Operator):
     directory: StringProperty(name="Folder", subtype="DIR_PATH", description="Default: the panel's")
     iteration: IntProperty(name="Iteration", default=-1, description="-1: the shown iteration")
 
+    @guarded
     def execute(self, context):
         from ..core.export import export_iteration
 
@@ -463,6 +474,7 @@ class BATHYWARP_OT_import_checkpoints(bpy.types.Operator):
 
     filepath: StringProperty(name="Check points", subtype="FILE_PATH")
 
+    @guarded
     def execute(self, context):
         from ..core.checkpoints import read_checkpoints
 
@@ -494,6 +506,7 @@ class BATHYWARP_OT_calibrate_cf(bpy.types.Operator):
     bl_idname = "bathywarp.calibrate_cf"
     bl_label = "Calibrate Correction Factor"
 
+    @guarded
     def execute(self, context):
         import json
 
@@ -529,6 +542,7 @@ class BATHYWARP_OT_apply_cf(bpy.types.Operator):
 
     filepath: StringProperty(name="Output", subtype="FILE_PATH", description="Default: in the export folder")
 
+    @guarded
     def execute(self, context):
         import json
 
@@ -563,6 +577,7 @@ class BATHYWARP_OT_accuracy_report(bpy.types.Operator):
 
     open_report: bpy.props.BoolProperty(name="Open", default=True)
 
+    @guarded
     def execute(self, context):
         from ..core.evaluation_report import evaluate_all
 

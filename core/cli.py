@@ -13,7 +13,7 @@ import sys
 import textwrap
 from typing import Callable
 
-from .errors import BathywarpError, describe, is_user_fault
+from .errors import BathywarpError, describe, fault_line, is_user_fault
 from .limits import DEFAULT_MAX_CELLS, DEFAULT_MAX_PIXELS
 
 PROG = "bathywarp"
@@ -785,8 +785,7 @@ def main(argv: list[str] | None = None, prog: str = PROG) -> int:
                 print(f"{prog} {args.verb}: error: {describe(exc)}", file=sys.stderr)
                 return 2
             log = _write_crash_log(args, exc)
-            print(f"{prog} {args.verb}: internal error ({type(exc).__name__}: {describe(exc)}); this is a bug in "
-                  f"Bathywarp, please report it with the log {log}", file=sys.stderr)
+            print(f"{prog} {args.verb}: {fault_line(exc)} with the log {log}", file=sys.stderr)
             return 1
     if getattr(args, "json", False):
         print(json.dumps(result, sort_keys=True))

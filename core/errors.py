@@ -68,3 +68,11 @@ def describe(exc: BaseException) -> str:
         text = text.split(") ", 1)[-1] if ") " in text else text
         return f"OpenCV: {text}"
     return text or type(exc).__name__
+
+
+def fault_line(exc: BaseException) -> str:
+    """The one line a user sees for any exception, in the CLI and in the add-on alike."""
+    if is_user_fault(exc):
+        return describe(exc)
+    return (f"internal error ({type(exc).__name__}: {describe(exc)}); this is a bug in Bathywarp, "
+            "please report it")

@@ -160,9 +160,10 @@ def check_overlap(raster: Raster, block: Block, path: str) -> float:
     if share == 0.0:
         x0, x1, y0, y1 = raster.extent
         bx0, bx1, by0, by1 = block_extent(block, z)
-        raise InputError(path, f"the DSM ({x0:.1f}..{x1:.1f}, {y0:.1f}..{y1:.1f}) has no valid cell under the "
-                         f"photos ({bx0:.1f}..{bx1:.1f}, {by0:.1f}..{by1:.1f}, in the block's frame): another "
-                         "coordinate system, or the block's origin not applied?")
+        raise InputError(path, f"the DSM does not overlap the photos' footprints: no valid cell of its "
+                         f"{x0:.1f}..{x1:.1f} x {y0:.1f}..{y1:.1f} lies under the photos' {bx0:.1f}..{bx1:.1f} x "
+                         f"{by0:.1f}..{by1:.1f} (block frame); another coordinate system, or the block's origin "
+                         "not applied?")
     return share
 
 

@@ -240,3 +240,49 @@ def test_check_points_calibration_and_report_in_the_panel(sim_block, tmp_path, r
     assert abs(_json.loads(stdout.strip().splitlines()[-1])["c"] - out["cf"]["c"]) < 1e-12
     assert (tmp_path / "export" / "dsm_cf.tif").is_file() and (tmp_path / "export" / "dsm_cf_depth.tif").is_file()
     assert (tmp_path / "report.html").stat().st_size > 10000
+
+
+def test_operator_faults_report_the_cli_line_and_restore_the_settings(sim_block, tmp_path):
+    """The reliability faults through the panel: the same one line as the CLI, settings and data as before."""
+    out = _run("""
+    import shutil
+    from bathywarp.core import pipeline
+    def state():
+        return (sorted(o.name for o in bpy.data.objects) + sorted(m.name for m in bpy.data.meshes),
+                s.cameras_path, s.photos_dir, s.dsm_path, s.out_dir, s.step)
+    run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=D + "/photos")
+    s.ior = 1.34; s.water_level = 0.0
+    results = {}
+    before = state()
+    results["inside"] = run(bpy.ops.bathywarp.run_correction, out_dir=D + "/photos/run")
+    results["inside_unchanged"] = state() == before and not os.path.exists(D + "/photos/run")
+    s.step = 100000
+    before = state()
+    results["step"] = run(bpy.ops.bathywarp.run_correction, out_dir=os.environ["TMP"] + "/run")
+    results["step_written"] = os.path.exists(os.environ["TMP"] + "/run")
+    s.step = 16
+    def boom(*a, **k): raise OSError(28, "No space left on device", "/full/disk/dsm.tif")
+    pipeline.run_correction = boom
+    before = state()
+    results["disk"] = run(bpy.ops.bathywarp.run_correction, out_dir=os.environ["TMP"] + "/run2")
+    results["disk_unchanged"] = state() == before
+    dup = os.environ["TMP"] + "/dup"; shutil.copytree(D + "/colmap", dup)
+    from bathywarp.core.loaders import load_cameras
+    from bathywarp.core.io_colmap import write_colmap
+    from bathywarp.core.block import BlockImage
+    b = load_cameras(D + "/colmap")
+    ims = list(b.images); ims[1] = BlockImage(ims[0].name + "x", ims[1].camera_id, ims[1].pose)
+    write_colmap(b.with_images(ims), dup, binary=False)
+    txt = open(dup + "/images.txt").read().replace(ims[0].name + "x", ims[0].name)
+    open(dup + "/images.txt", "w").write(txt)
+    before = state()
+    results["dup"] = run(bpy.ops.bathywarp.import_cameras, cameras=dup, photos=D + "/photos")
+    results["dup_unchanged"] = state() == before
+    print(json.dumps(results))
+    """, sim_block, tmp_path)
+    assert out["inside"][0] == ["CANCELLED"] and "lies inside --images" in out["inside"][1], out["inside"]
+    assert out["inside_unchanged"]
+    assert out["step"][0] == ["CANCELLED"] and "--step 256" in out["step"][1] and not out["step_written"]
+    assert out["disk"][0] == ["CANCELLED"] and "/full/disk/dsm.tif: No space left on device" in out["disk"][1]
+    assert out["disk_unchanged"]
+    assert out["dup"][0] == ["CANCELLED"] and "appears more than once" in out["dup"][1] and out["dup_unchanged"]

@@ -188,7 +188,7 @@ CLI_ROWS = [
     ("- --dsm that does not exist", lambda r, t: _correct(r, f"{t}/run", "--dsm", f"{r}/nope.tif"), 2, ["nope.tif"]),
     ("5 warp --dsm far from the photos",
      lambda r, t: ["warp", *_block_args(r), "--dsm", f"{r}/far.tif", "--out", f"{t}/w"], 2,
-     ["far.tif", "no valid cell under the photos"]),
+     ["far.tif", "does not overlap the photos"]),
 ]
 
 
@@ -238,7 +238,7 @@ def test_5_resume_with_a_dsm_that_does_not_overlap_is_refused(blk, tmp_path, run
     code, _, err = run_cli(*_correct(blk, out))
     assert code == 0, err
     code, _, err = run_cli(*_correct(blk, out, "--resume-with", f"{blk}/far.tif"))
-    assert code == 2 and "far.tif" in err and "no valid cell under the photos" in err
+    assert code == 2 and "far.tif" in err and "does not overlap the photos" in err
     assert not os.path.exists(os.path.join(out, "iter_01", "stats.json"))
 
 
