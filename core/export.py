@@ -42,14 +42,14 @@ def export_iteration(run_dir: str, iteration: int, dest: str, block: Block, wate
         os.makedirs(folder, exist_ok=True)
         names = []
         for im in block.images:
-            name = os.path.basename(im.path or im.name)
+            name = im.output_name
             src = os.path.join(images, name)
             if not os.path.isfile(src):
                 raise InputError(src, "warped photo missing: the iteration did not finish")
             with atomic_path(os.path.join(folder, name), os.path.splitext(name)[1]) as tmp:
                 shutil.copyfile(src, tmp)
-            names.append(BlockImage(name, im.camera_id, im.pose, os.path.join(folder, name)))
-        b = Block(block.cameras, names, block.origin, block.crs, block.source)
+            names.append(BlockImage(name, im.camera_id, im.pose, os.path.join(folder, name), name))
+        b = block.with_images(names)
         write_colmap(b, os.path.join(folder, "colmap"))
         write_metashape_xml(b, os.path.join(folder, "cameras.xml"))
         out["photos"] = folder

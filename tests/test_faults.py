@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bathywarp.core import cli, pipeline
+from bathywarp.core import pipeline
 from bathywarp.core.block import Block, BlockImage
 from bathywarp.core.dsm import DsmResult
 from bathywarp.core.io_colmap import write_colmap
