@@ -29,8 +29,18 @@ the original photos.
 Conventions (every verb): world coordinates are the block's local metric frame,
 Z up; --water-level is in the same units; the refractive index is --ior N or
 --salinity S --temperature T --wavelength NM; --json prints the machine-readable
-result as the last line of stdout. Exit status 0 on success, 2 with a one-line
-reason on stderr when an input or setting is unusable.
+result as the last line of stdout.
+
+Nothing is lost: the original photos are never modified, no output may be an
+input or lie inside an input folder, files are written atomically, one process at
+a time works in an output folder, and a rerun of the same command resumes (with
+other settings it is refused). Photos, rasters and point grids are checked against
+--max-pixels / --max-cells before they are decoded.
+
+Exit status: 0 done; 2 an input, a setting, the disk or the system refused, with
+one line on stderr naming the file and the cause; 1 a bug in Bathywarp (one line,
+and the traceback in a bathywarp-error-*.log in the output folder); 130
+interrupted (Ctrl-C or SIGTERM), finished work kept.
 """
 
 _EPILOG = """\
@@ -454,10 +464,15 @@ def _add_correct(sub: argparse._SubParsersAction) -> None:
 
             Writes OUT/iter_00/dsm.tif, then OUT/iter_kk/{images/, dsm.tif, stats.json}
             for each iteration, and OUT/report.json. Rerunning the same command resumes:
-            finished iterations and photos are kept. With --dsm-source external the run
-            stops after an iteration's photos are written with their cameras (COLMAP and
-            Metashape XML, see iter_kk/README.txt); build a DSM elsewhere and rerun with
-            --resume-with DSM.tif."""),
+            finished iterations and photos are kept. The loop watches itself: when the
+            submerged change grows twice in a row, or the DSM loses more than half of
+            iteration 0's cells, it stops, marks the run "diverged" and keeps the best
+            iteration as the final DSM (the smallest change, or the best seabed RMSE
+            against --reference); --keep-going runs every iteration regardless.
+
+            With --dsm-source external the run stops after an iteration's photos are
+            written with their cameras (COLMAP and Metashape XML, see iter_kk/README.txt);
+            build a DSM elsewhere and rerun with --resume-with DSM.tif."""),
         epilog=_wrap("""
             examples:
               bathywarp correct --images photos --cameras sparse/0 --water-level 0 \\
