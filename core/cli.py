@@ -431,7 +431,7 @@ def _run_dsm(args: argparse.Namespace) -> dict:
     if args.cell is not None and not args.cell > 0:
         raise BathywarpError(f"--cell {args.cell} must be a positive number of metres")
     block = _block_from(args)
-    check_block(block, args.water_level if args.water_level is not None else -1e300, args.max_pixels)
+    check_block(block, args.water_level if args.refraction else None, args.max_pixels)
     _check_out(args, block, args.out)
     surface = n = None
     if args.refraction:
