@@ -1,9 +1,14 @@
 #!/usr/bin/env python3
 """Build the Blender extension zip(s) with Blender's own extension tool.
 
-1. Download the wheels named in ``blender_manifest.toml`` (never numpy: Blender has
-   its own) into ``./wheels`` with ``pip download``, per platform.
-2. Validate the manifest and build one zip per platform
+1. Check the wheels named in ``blender_manifest.toml`` against its platforms and the
+   Pythons of the Blender versions it supports (``blender_version_min`` to
+   ``blender_version_max``: 3.11 for Blender 4.2 to 5.0, 3.13 for 5.1 and 5.2): every
+   bundled package needs a wheel for each platform and Python (an ``abi3`` or pure
+   wheel serves every Python from its own on). A gap fails the build, naming it.
+2. Download them (never numpy: Blender has its own) into ``./wheels`` with
+   ``pip download``, per platform and Python.
+3. Validate the manifest and build one zip per platform
    (``blender_ext.py build --split-platforms``, what ``blender --command extension
    build --split-platforms`` runs) into ``dist/``.
 
@@ -30,6 +35,9 @@ PIP_PLATFORMS = {  # Blender platform -> (pip --platform tags, wheel file name f
     "windows-x64": (["win_amd64"], ("win_amd64",)),
     "macos-arm64": (["macosx_14_0_arm64", "macosx_13_0_arm64", "macosx_11_0_arm64"], ("macosx", "arm64")),
 }
+# The Python of each Blender release (what its `bpy` wheel on PyPI requires); later releases: the last one's.
+BLENDER_PYTHON = {(4, 2): (3, 11), (4, 3): (3, 11), (4, 4): (3, 11), (4, 5): (3, 11), (5, 0): (3, 11),
+                  (5, 1): (3, 13), (5, 2): (3, 13)}
 
 
 def blender_ext() -> str:
@@ -46,9 +54,67 @@ def blender_ext() -> str:
     return hits[0]
 
 
-def manifest_wheels() -> list[str]:
+def read_manifest() -> dict:
     with open(os.path.join(ROOT, "blender_manifest.toml"), "rb") as fh:
-        return [os.path.normpath(os.path.join(ROOT, w)) for w in tomllib.load(fh).get("wheels", [])]
+        return tomllib.load(fh)
+
+
+def manifest_wheels() -> list[str]:
+    return [os.path.normpath(os.path.join(ROOT, w)) for w in read_manifest().get("wheels", [])]
+
+
+def _release(text: str) -> tuple[int, int]:
+    major, minor = (int(x) for x in text.split(".")[:2])
+    return major, minor
+
+
+def blender_pythons(data: dict) -> list[tuple[int, int]]:
+    """The Pythons of the Blender releases from ``blender_version_min`` up to (not including) ``_max``."""
+    lo = _release(data["blender_version_min"])
+    hi = _release(data["blender_version_max"]) if data.get("blender_version_max") else None
+    newest = max(BLENDER_PYTHON)
+    releases = [r for r in BLENDER_PYTHON if r >= lo and (hi is None or r < hi)] or [newest]
+    return sorted({BLENDER_PYTHON[r] for r in releases})
+
+
+def wheel_pythons(wheel: str) -> tuple[tuple[int, int], bool]:
+    """(lowest Python, True when it serves every later Python too: abi3 or pure) from the wheel's tags."""
+    parts = os.path.basename(wheel)[:-len(".whl")].split("-")
+    if len(parts) not in (5, 6):
+        raise SystemExit(f"build: not a wheel file name: {os.path.basename(wheel)}")
+    pys, abis = parts[-3].split("."), parts[-2].split(".")
+    found = [m for t in pys if (m := re.fullmatch(r"(?:cp|py)(\d)(\d*)", t))]
+    if not found or len(found) != len(pys):
+        raise SystemExit(f"build: cannot read the Python tag of {os.path.basename(wheel)}")
+    lowest = min((int(m.group(1)), int(m.group(2) or 0)) for m in found)
+    return lowest, "abi3" in abis or abis == ["none"]
+
+
+def check_wheels(data: dict) -> None:
+    """Every bundled package has a wheel for each manifest platform and each Python of its Blender releases."""
+    pythons = blender_pythons(data)
+    platforms = data.get("platforms") or sorted(PIP_PLATFORMS)
+    have: dict[str, list[tuple[str | None, tuple[int, int], bool]]] = {}
+    problems = []
+    for w in data.get("wheels", []):
+        name = os.path.basename(w)
+        plat = platform_of(name)
+        if plat is not None and plat not in platforms:
+            problems.append(f"{name} is for {plat}, which is not in the manifest's platforms {platforms}")
+        lowest, onwards = wheel_pythons(name)
+        if not onwards and lowest not in pythons:
+            problems.append(f"{name} is for Python {lowest[0]}.{lowest[1]}, which no Blender of the manifest's "
+                            f"range runs (Pythons {', '.join(f'{a}.{b}' for a, b in pythons)})")
+        have.setdefault(name.split("-")[0].lower(), []).append((plat, lowest, onwards))
+    for dist, wheels in sorted(have.items()):
+        for plat in platforms:
+            for py in pythons:
+                if not any(p in (None, plat) and (low == py or (onwards and low <= py)) for p, low, onwards in wheels):
+                    releases = ", ".join(f"{a}.{b}" for (a, b), v in sorted(BLENDER_PYTHON.items()) if v == py)
+                    problems.append(f"no {dist} wheel for Python {py[0]}.{py[1]} (Blender {releases}) on {plat}")
+    if problems:
+        raise SystemExit("build: blender_manifest.toml's wheels do not cover its platforms and Pythons:\n  "
+                         + "\n  ".join(problems))
 
 
 def platform_of(wheel: str) -> str | None:
@@ -72,8 +138,10 @@ def download(wheels: list[str], platforms: list[str]) -> None:
             raise SystemExit(f"build: cannot parse wheel name {w}")
         spec = f"{m.group(1).replace('_', '-')}=={m.group(2)}"
         tags = [] if plat is None else sum((["--platform", t] for t in PIP_PLATFORMS[plat][0]), [])
+        (major, minor), onwards = wheel_pythons(w)
+        python = "3.11" if onwards else f"{major}.{minor}"  # abi3 / pure: asked for as Blender 4.2's Python
         subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--only-binary=:all:",
-                        "--python-version", "3.11", *tags, "-d", os.path.join(ROOT, "wheels"), spec], check=True)
+                        "--python-version", python, *tags, "-d", os.path.join(ROOT, "wheels"), spec], check=True)
         if not os.path.isfile(w):
             raise SystemExit(f"build: pip did not produce {os.path.basename(w)}")
 
@@ -82,6 +150,7 @@ def build(platforms: list[str], out: str) -> list[str]:
     wheels = manifest_wheels()
     if any("numpy" in os.path.basename(w).lower() for w in wheels):
         raise SystemExit("build: numpy must never be bundled (Blender ships its own)")
+    check_wheels(read_manifest())
     download(wheels, platforms)
     tool = blender_ext()
     subprocess.run([sys.executable, tool, "validate", ROOT], check=True)
@@ -115,8 +184,7 @@ def build(platforms: list[str], out: str) -> list[str]:
 
 
 def _version() -> str:
-    with open(os.path.join(ROOT, "blender_manifest.toml"), "rb") as fh:
-        return tomllib.load(fh)["version"]
+    return read_manifest()["version"]
 
 
 def main() -> None:
