@@ -70,36 +70,66 @@ def test_cli_command_runs_the_same_main():
     assert json.loads(out["out"].strip().splitlines()[-1])["ior"] == pytest.approx(1.3408, abs=5e-5)
 
 
-def test_built_zip_installs_and_enables_as_a_real_extension(tmp_path):
+def test_built_zip_installs_and_enables_as_a_real_extension(tmp_path, sim_block):
+    """The zip built for this machine, installed into this Blender and enabled; then Blender started again: the
+    zip's wheels for this Python are the ones imported, its `bathywarp` command runs, its operators import a block."""
     dist = tmp_path / "dist"
     r = subprocess.run([sys.executable, os.path.join(ROOT, "build.py"), "--platform", "linux-x64", "--out", str(dist)],
                        capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, r.stderr[-3000:]
     zips = [z for z in os.listdir(dist) if z.endswith("linux_x64.zip")]
     assert zips, os.listdir(dist)
-    out = run_blender_python(SNAPSHOT + f"""
+    user = str(tmp_path / "user")
+    prelude = SNAPSHOT + """
     import json, sys, os, io, contextlib
     import bpy, addon_utils
+    name = "bl_ext.user_default.bathywarp"
+    def cli(mod, *args):
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            code = mod.addon._run_cli(list(args))
+        return code, buf.getvalue()
+    """
+    out = run_blender_python(prelude + f"""
     before = snapshot()
     res = bpy.ops.extensions.package_install_files(filepath={str(dist / zips[0])!r}, repo="user_default",
                                                    enable_on_install=True)
-    name = "bl_ext.user_default.bathywarp"
     mod = sys.modules.get(name)
     enabled = addon_utils.check(name)[1]
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        code = mod.addon._run_cli(["theory", "--focal-mm", "4.3", "--pixel-um", "1.55", "--format", "4000x3000",
-                                   "--height", "100", "--overlap", "80", "--apparent-depth", "15", "--ior", "1.34",
-                                   "--json"])
+    code, text = cli(mod, "theory", "--focal-mm", "4.3", "--pixel-um", "1.55", "--format", "4000x3000", "--height",
+                     "100", "--overlap", "80", "--apparent-depth", "15", "--ior", "1.34", "--json")
     core_file = sys.modules[name + ".core.theory"].__file__
     addon_utils.disable(name)
     after = snapshot()
     print(json.dumps({{"res": sorted(res), "file": mod.__file__, "enabled": enabled, "code": code,
-                       "out": buf.getvalue(), "core_file": core_file, "before": before, "after": after}}))
-    """, env={"BLENDER_USER_RESOURCES": str(tmp_path / "user")})
+                       "out": text, "core_file": core_file, "before": before, "after": after}}))
+    """, env={"BLENDER_USER_RESOURCES": user})
     assert out["res"] == ["FINISHED"] and out["enabled"]
-    assert out["file"].startswith(str(tmp_path / "user"))          # the installed copy, not the source tree
-    assert out["core_file"].startswith(str(tmp_path / "user"))
+    assert out["file"].startswith(user)          # the installed copy, not the source tree
+    assert out["core_file"].startswith(user)
     assert out["code"] == 0
     assert json.loads(out["out"].strip().splitlines()[-1])["min"] == pytest.approx(-8.23, abs=0.01)
     assert out["before"] == out["after"]
+
+    # Blender started again: the extension's wheel folder comes first on sys.path, as in a Blender with its own Python.
+    out = run_blender_python(prelude + f"""
+    mod = addon_utils.enable(name, default_set=True, handle_error=None)
+    import cv2, numpy, pycolmap, tifffile
+    files = {{m.__name__: m.__file__ for m in (cv2, numpy, pycolmap, tifffile)}}
+    index = cli(mod, "index", "--salinity", "35", "--temperature", "20", "--json")
+    D = {sim_block!r}
+    imported = sorted(bpy.ops.bathywarp.import_cameras(cameras=D + "/colmap", photos=D + "/photos"))
+    scene = bpy.context.scene
+    cams, images = len([o for o in scene.objects if "bathywarp_image" in o]), scene.bathywarp.image_count
+    op_file = sys.modules[name + ".addon.operators"].__file__
+    print(json.dumps({{"file": mod.__file__, "index": index, "imported": imported, "cams": cams, "images": images,
+                       "files": files, "op_file": op_file, "python": "python{{}}.{{}}".format(*sys.version_info[:2])}}))
+    """, env={"BLENDER_USER_RESOURCES": user})
+    assert out["file"].startswith(user) and out["op_file"].startswith(user)
+    wheels = os.path.join(user, "extensions", ".local", "lib", out["python"], "site-packages")
+    for m in ("cv2", "pycolmap", "tifffile"):                         # the zip's wheels for this Python
+        assert out["files"][m].startswith(wheels), out["files"]
+    assert not out["files"]["numpy"].startswith(user)                 # Blender's own numpy, never bundled
+    assert out["index"][0] == 0
+    assert json.loads(out["index"][1].strip().splitlines()[-1])["ior"] == pytest.approx(1.3408, abs=5e-5)
+    assert out["imported"] == ["FINISHED"] and out["cams"] == out["images"] == 8
