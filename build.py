@@ -151,6 +151,11 @@ def build(platforms: list[str], out: str) -> list[str]:
     if any("numpy" in os.path.basename(w).lower() for w in wheels):
         raise SystemExit("build: numpy must never be bundled (Blender ships its own)")
     check_wheels(read_manifest())
+    # Blender's tool packs every file of ./wheels into every zip, listed or not: refuse strays.
+    stray = sorted(set(glob.glob(os.path.join(ROOT, "wheels", "*"))) - set(wheels))
+    if stray:
+        raise SystemExit("build: not in blender_manifest.toml, would be packed into every zip (remove them): "
+                         + ", ".join(os.path.relpath(w, ROOT) for w in stray))
     download(wheels, platforms)
     tool = blender_ext()
     subprocess.run([sys.executable, tool, "validate", ROOT], check=True)

@@ -53,3 +53,13 @@ def test_wheel_tags():
     assert build.wheel_pythons("opencv_python_headless-4.11.0.86-cp37-abi3-win_amd64.whl") == ((3, 7), True)
     assert build.wheel_pythons("pycolmap-4.2.1-cp313-cp313-manylinux_2_28_x86_64.whl") == ((3, 13), False)
     assert build.wheel_pythons("tifffile-2026.3.3-py3-none-any.whl") == ((3, 0), True)
+
+
+def test_a_stray_file_in_wheels_is_refused_before_anything_is_downloaded(tmp_path, monkeypatch):
+    (tmp_path / "wheels").mkdir()
+    (tmp_path / "wheels" / "pycolmap-4.1.0-cp311-cp311-win_amd64.whl").write_bytes(b"")
+    (tmp_path / "blender_manifest.toml").write_bytes(open(os.path.join(ROOT, "blender_manifest.toml"), "rb").read())
+    monkeypatch.setattr(build, "ROOT", str(tmp_path))
+    monkeypatch.setattr(build, "download", lambda *a: pytest.fail("downloaded"))
+    with pytest.raises(SystemExit, match=r"would be packed into every zip.*pycolmap-4\.1\.0-cp311"):
+        build.build(["linux-x64"], str(tmp_path / "dist"))
