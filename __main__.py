@@ -1,6 +1,6 @@
 """``python -m bathywarp``: the command line (same verbs as ``blender --command bathywarp``)."""
 import sys
 
-from .core.cli import main
+from .cli import main
 
 sys.exit(main())

@@ -3,7 +3,7 @@
 ``register()`` registers the settings (``scene.bathywarp``), the operators
 (``bathywarp.*``), the sidebar panels, the water-plane handler and the ``bathywarp`` command line
 (``blender --command bathywarp VERB ...``), which runs the same
-:func:`bathywarp.core.cli.main` as ``python -m bathywarp``.
+:func:`bathywarp.cli.main` as ``python -m bathywarp``.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ _cli_handle = None
 
 def _run_cli(argv: list[str]) -> int:
     """Entry point of ``blender --command bathywarp``: the very same function as the Python CLI."""
-    from ..core.cli import main
+    from ..cli import main
 
     return main(list(argv), prog="blender --command bathywarp")
 

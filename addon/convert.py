@@ -10,19 +10,18 @@ import json
 import os
 
 import bpy
-import mathutils
 import numpy as np
 
+from ..blend import clear_collection, mesh_from_grid, pose_matrix
 from ..core.block import Block
 from ..core.camera import Camera
-from ..core.meshgrid import GridMesh, auto_stride, raster_mesh
+from ..core.meshgrid import auto_stride, raster_mesh
 from ..core.raster import Raster
 from ..core.viz import surface_colours
 
 CAMERAS_COLLECTION = "Bathywarp cameras"
 SECTION_COLLECTION = "Bathywarp cross section"
 COLOUR_ATTRIBUTE = "bathywarp_colour"
-_BLENDER_FROM_COLMAP = np.diag([1.0, -1.0, -1.0])
 
 #: Core objects the scene refers to (not storable in Blender properties): rasters by path, the block.
 _CACHE: dict[str, object] = {}
@@ -63,16 +62,6 @@ def _collection(scene: bpy.types.Scene, name: str, parent: bpy.types.Collection 
     return coll
 
 
-def clear_collection(coll: bpy.types.Collection) -> None:
-    """Remove the collection's objects, and their data when nothing else uses it."""
-    for obj in list(coll.objects):
-        data = obj.data
-        bpy.data.objects.remove(obj)
-        if data is not None and data.users == 0:
-            {bpy.types.Mesh: bpy.data.meshes, bpy.types.Camera: bpy.data.cameras,
-             bpy.types.Curve: bpy.data.curves}.get(type(data), bpy.data.meshes).remove(data)
-
-
 def camera_to_blender(cam: Camera, data: bpy.types.Camera) -> None:
     """Lens, sensor and shift so that Blender's pinhole equals the camera (without its distortion)."""
     fx, fy = cam.focal
@@ -84,13 +73,6 @@ def camera_to_blender(cam: Camera, data: bpy.types.Camera) -> None:
     big = float(max(cam.width, cam.height))
     data.shift_x = (cam.width / 2.0 - cx) / big
     data.shift_y = (cy - cam.height / 2.0) / big
-
-
-def pose_matrix(pose) -> mathutils.Matrix:
-    m = np.eye(4)
-    m[:3, :3] = pose.rotation @ _BLENDER_FROM_COLMAP
-    m[:3, 3] = pose.centre
-    return mathutils.Matrix(m.tolist())
 
 
 def block_to_scene(scene: bpy.types.Scene, block: Block, backgrounds: dict[str, str]) -> bpy.types.Collection:
@@ -142,19 +124,6 @@ def load_raster(path: str, origin: np.ndarray) -> Raster:
     if key not in _CACHE:
         _CACHE[key] = load_dsm(path, origin=origin)
     return _CACHE[key]
-
-
-def mesh_from_grid(name: str, grid: GridMesh) -> bpy.types.Mesh:
-    """A Blender mesh of a core grid mesh, filled with foreach_set (no per-vertex Python)."""
-    mesh = bpy.data.meshes.new(name)
-    mesh.vertices.add(len(grid.vertices))
-    mesh.vertices.foreach_set("co", grid.vertices.astype(np.float32).ravel())
-    mesh.loops.add(grid.quads.size)
-    mesh.loops.foreach_set("vertex_index", grid.quads.ravel())
-    mesh.polygons.add(len(grid.quads))
-    mesh.polygons.foreach_set("loop_start", (np.arange(len(grid.quads)) * 4).astype(np.int32))
-    mesh.update(calc_edges=True)
-    return mesh
 
 
 def raster_to_mesh(raster: Raster, name: str, collection: bpy.types.Collection, max_vertices: int,

@@ -28,7 +28,7 @@ import numpy as np
 
 from bathywarp.core.accuracy import compare_surfaces
 from bathywarp.core.cf import apply_factor
-from bathywarp.core.cli import main as cli
+from bathywarp.cli import main as cli
 from bathywarp.core.dsm import build_dsm
 from bathywarp.core.imagecompare import fixed_point_offsets
 from bathywarp.core.loaders import load_cameras, load_dsm

@@ -14,8 +14,7 @@ def compare_surfaces(dsm: Raster, reference: Raster, water_level: float, min_dep
     Seabed: reference deeper than ``min_depth`` below ``water_level``; land: reference above the water.
     Error = DSM − reference (negative: the DSM is too deep).
     """
-    gx, gy = np.meshgrid(dsm.x_centres(), dsm.y_centres())
-    ref = reference.sample(gx, gy)
+    ref = reference.sample_at(dsm)
     err = dsm.data - ref
     out: dict = {}
     for name, sel in (("seabed", ref < water_level - min_depth), ("land", ref > water_level)):
@@ -37,8 +36,7 @@ def compare_surfaces(dsm: Raster, reference: Raster, water_level: float, min_dep
 
 def surface_change(new: Raster, old: Raster, water_level: float) -> dict:
     """Change of the submerged DSM between two iterations (new − old, at ``new``'s cells)."""
-    gx, gy = np.meshgrid(new.x_centres(), new.y_centres())
-    prev = old.sample(gx, gy)
+    prev = old.sample_at(new)
     both = np.isfinite(prev) & np.isfinite(new.data)
     sub = both & ((new.data < water_level) | (prev < water_level))
     d = (new.data - prev)[sub]

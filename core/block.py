@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from .camera import Camera, Pose
+from .camera import Camera, Pose, backproject
 from .errors import InputError
 
 
@@ -107,3 +107,20 @@ class Block:
         """Mean ground sample distance (m/px) at height ``ground_z`` for near-nadir photos."""
         g = [self.camera_of(im).gsd(abs(im.pose.centre[2] - ground_z)) for im in self.images]
         return float(np.mean(g)) if g else float("nan")
+
+
+def footprint_extent(block: Block, z: float, margin: float = 0.1) -> tuple[float, float, float, float]:
+    """Bounding box of all photos' straight footprints on the plane Z = z, widened by ``margin``."""
+    pts = []
+    for im in block.images:
+        cam = block.camera_of(im)
+        w, h = cam.width, cam.height
+        border = np.array([[0, 0], [w, 0], [w, h], [0, h], [w / 2, 0], [w, h / 2], [w / 2, h], [0, h / 2]], float)
+        d = backproject(cam, im.pose, border)
+        t = (z - im.pose.centre[2]) / d[:, 2]
+        pts.append(im.pose.centre + t[:, None] * d)
+    p = np.concatenate(pts)
+    xmin, ymin = p[:, :2].min(axis=0)
+    xmax, ymax = p[:, :2].max(axis=0)
+    mx, my = margin * (xmax - xmin), margin * (ymax - ymin)
+    return float(xmin - mx), float(xmax + mx), float(ymin - my), float(ymax + my)

@@ -168,3 +168,13 @@ def in_image(camera: Camera, pixels: ArrayLike, margin: float = 0.0) -> NDArray[
     with np.errstate(invalid="ignore"):
         return ((px[:, 0] >= margin) & (px[:, 0] <= camera.width - margin)
                 & (px[:, 1] >= margin) & (px[:, 1] <= camera.height - margin))
+
+
+def ground_points(camera: Camera, pose: Pose, z: float, step: int = 16) -> NDArray[np.float64]:
+    """Where a grid of the photo's pixels meets the plane Z = z (straight rays)."""
+    xs = np.linspace(0, camera.width, max(2, camera.width // step))
+    ys = np.linspace(0, camera.height, max(2, camera.height // step))
+    gx, gy = np.meshgrid(xs, ys)
+    d = backproject(camera, pose, np.column_stack([gx.ravel(), gy.ravel()]))
+    t = (z - pose.centre[2]) / d[:, 2]
+    return pose.centre + t[:, None] * d

@@ -19,10 +19,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .block import Block
-from .camera import backproject
+from .camera import backproject, ground_points
 from .errors import InputError, SettingsError
 from .intersect import intersect_lines
-from .matcher import (MatchSettings, Pair, ground_points, match_pair, rectify, rectifying_rotation,
+from .matcher import (MatchSettings, Pair, match_pair, rectify, rectifying_rotation,
                       select_pairs, triangulate_disparity)
 from .io_pointcloud import group_median
 from .photos import check_photo_size, read_gray

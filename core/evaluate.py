@@ -75,8 +75,7 @@ def at_checkpoints(dsm: Raster, ids: list[str], xyz: NDArray[np.float64], water_
 
 def against_raster(dsm: Raster, reference: Raster, water_level: float) -> dict:
     """DSM-to-DSM differences at the DSM's cells."""
-    gx, gy = np.meshgrid(dsm.x_centres(), dsm.y_centres())
-    ref = reference.sample(gx, gy)
+    ref = reference.sample_at(dsm)
     ok = np.isfinite(ref) & np.isfinite(dsm.data)
     res = _split(ref[ok], (dsm.data - ref)[ok], water_level)
     res["coverage"] = float(ok.sum() / max(1, int(np.isfinite(ref).sum())))

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .block import Block
-from .camera import Camera, Pose, backproject, project, to_opencv_pixels
+from .camera import Camera, Pose, backproject, ground_points, project, to_opencv_pixels
 from .intersect import triangulate
 from .surface import WaterSurface
 
@@ -47,16 +47,6 @@ class MatchSettings:
     views_per_point: int = 3   # pairs wanted over each part of the ground
     max_side: int = 2000       # photos larger than this (pixels, longer side) are matched at a reduced scale
     min_region: int = 400     # matched regions smaller than this (pixels) are dropped
-
-
-def ground_points(camera: Camera, pose: Pose, z: float, step: int = 16) -> NDArray[np.float64]:
-    """Where a grid of the photo's pixels meets the plane Z = z (straight rays)."""
-    xs = np.linspace(0, camera.width, max(2, camera.width // step))
-    ys = np.linspace(0, camera.height, max(2, camera.height // step))
-    gx, gy = np.meshgrid(xs, ys)
-    d = backproject(camera, pose, np.column_stack([gx.ravel(), gy.ravel()]))
-    t = (z - pose.centre[2]) / d[:, 2]
-    return pose.centre + t[:, None] * d
 
 
 def select_pairs(block: Block, z_ground: float, settings: MatchSettings = MatchSettings()) -> list[Pair]:

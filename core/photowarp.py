@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .atomic import atomic_path
+from .atomic import atomic_path, read_json, write_json
 from .block import Block, BlockImage
 from .errors import BathywarpError, InputError, SettingsError, is_user_fault
 from .jpeg_meta import metadata_segments, with_metadata
@@ -184,8 +184,7 @@ def warp_block(block: Block, dsm: RaycastGrid, surface: WaterSurface, ior: float
     for im, (out, meta) in zip(block.images, paths):
         key = warp_key(block, im, dsm, surface, ior, settings, digest)
         if os.path.isfile(out) and os.path.isfile(meta):
-            with open(meta, encoding="utf-8") as fh:
-                old = json.load(fh)
+            old = read_json(meta)
             if old.get("key", key) != key:
                 raise SettingsError(f"{out_dir} holds {im.output_name} warped with other settings, another DSM "
                                     "or another photo: use another output folder, or delete it to start again")
@@ -201,8 +200,7 @@ def warp_block(block: Block, dsm: RaycastGrid, surface: WaterSurface, ior: float
 
     def one(im: BlockImage, out: str, meta: str, key: str) -> dict:
         st = {**warp_photo(block, im, dsm, surface, ior, out, settings), "key": key}
-        with atomic_path(meta, ".json") as tmp, open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(st, fh)
+        write_json(meta, st, indent=None, sort_keys=False)
         return st
 
     workers = threads or min(4, os.cpu_count() or 1)

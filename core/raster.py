@@ -92,6 +92,11 @@ class Raster:
         col, row = self.colrow(x, y)
         return bilinear(self.data, col, row, inside=self.contains(x, y))
 
+    def sample_at(self, other: "Raster") -> NDArray[np.float64]:
+        """This raster sampled (bilinear) at ``other``'s cell centres: an array of ``other``'s shape."""
+        gx, gy = np.meshgrid(other.x_centres(), other.y_centres())
+        return self.sample(gx, gy)
+
     def sample_nearest(self, x: ArrayLike, y: ArrayLike) -> NDArray[np.float64]:
         """Height of the cell containing (x, y); NaN outside."""
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)

@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from .atomic import atomic_path
+from .atomic import atomic_path, write_json
 from .raster import Raster
 from .viz import colour_map, symmetric_range
 
@@ -132,8 +131,7 @@ def png_data_uri(image: NDArray[np.uint8]) -> str:
 
 def error_map(dsm: Raster, reference: Raster, max_side: int = 900) -> tuple[str, float]:
     """The DSM − reference map as a diverging-colour PNG (data URI) and its colour range (± m)."""
-    gx, gy = np.meshgrid(dsm.x_centres(), dsm.y_centres())
-    diff = dsm.data - reference.sample(gx, gy)
+    diff = dsm.data - reference.sample_at(dsm)
     lo, hi = symmetric_range(diff)
     rgba = colour_map(diff.ravel(), lo, hi, diverging=True).reshape(diff.shape + (4,))
     img = (rgba[..., 2::-1] * 255).astype(np.uint8)
@@ -167,6 +165,5 @@ def write_report(path: str, title: str, sections: list[tuple[str, str]], data: d
            f"<style>{style}</style></head><body><h1>{html.escape(title)}</h1>{body}</body></html>")
     with atomic_path(path, ".html") as tmp, open(tmp, "w", encoding="utf-8") as fh:
         fh.write(doc)
-    with atomic_path(path.rsplit(".", 1)[0] + ".json", ".json") as tmp, open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(data, fh, indent=1, default=float)
+    write_json(path.rsplit(".", 1)[0] + ".json", data, sort_keys=False)
 

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .block import Block, BlockImage
+from .block import Block, BlockImage, footprint_extent
 from .camera import Camera, Pose, in_image, project
 from .errors import SettingsError
 from .raster import Raster
@@ -153,25 +153,6 @@ class Terrain:
         r = Raster.empty(xmin, ymax, cols, rows, cell)
         gx, gy = np.meshgrid(r.x_centres(), r.y_centres())
         return r.with_data(self.height(gx, gy))
-
-
-def footprint_extent(block: Block, z: float, margin: float = 0.1) -> tuple[float, float, float, float]:
-    """Bounding box of all photos' straight footprints on the plane Z = z, widened by ``margin``."""
-    from .camera import backproject
-
-    pts = []
-    for im in block.images:
-        cam = block.camera_of(im)
-        w, h = cam.width, cam.height
-        border = np.array([[0, 0], [w, 0], [w, h], [0, h], [w / 2, 0], [w, h / 2], [w / 2, h], [0, h / 2]], float)
-        d = backproject(cam, im.pose, border)
-        t = (z - im.pose.centre[2]) / d[:, 2]
-        pts.append(im.pose.centre + t[:, None] * d)
-    p = np.concatenate(pts)
-    xmin, ymin = p[:, :2].min(axis=0)
-    xmax, ymax = p[:, :2].max(axis=0)
-    mx, my = margin * (xmax - xmin), margin * (ymax - ymin)
-    return float(xmin - mx), float(xmax + mx), float(ymin - my), float(ymax + my)
 
 
 def make_terrain(plan: FlightPlan, block: Block, land_height: float = 3.0, max_depth: float = 6.0) -> Terrain:

@@ -23,17 +23,13 @@ from typing import Callable
 
 import bpy
 import cv2
-import mathutils
 import numpy as np
 
-from ..addon.convert import mesh_from_grid
+from ..blend import mesh_from_grid, pose_matrix
 from ..core.atomic import atomic_path
 from ..core.meshgrid import raster_mesh
 from ..core.camera import Camera
 from ..core.scene import Survey
-
-_BLENDER_FROM_COLMAP = np.diag([1.0, -1.0, -1.0])   # camera axes: COLMAP (y down, z forward) -> Blender
-
 
 @dataclass(frozen=True)
 class RenderSettings:
@@ -265,10 +261,7 @@ def render_survey(survey: Survey, folder: str, water: bool, settings: RenderSett
         for k, (im, path) in enumerate(todo):
             if cancelled is not None and cancelled():
                 break
-            m = np.eye(4)
-            m[:3, :3] = im.pose.rotation @ _BLENDER_FROM_COLMAP
-            m[:3, 3] = im.pose.centre
-            cam_obj.matrix_world = mathutils.Matrix(m.tolist())
+            cam_obj.matrix_world = pose_matrix(im.pose)
             fd, tmp = tempfile.mkstemp(prefix=".render-", suffix=".png", dir=folder)
             os.close(fd)
             try:

@@ -18,7 +18,7 @@ import json
 import os
 from dataclasses import asdict
 
-from ..core.atomic import atomic_path
+from ..core.atomic import read_json, write_json
 from ..core.block import Block, BlockImage
 from ..core.checkpoints import write_checkpoints
 from ..core.errors import SettingsError
@@ -40,8 +40,7 @@ def simulate(out: str, plan: FlightPlan, ior: float, dry: bool = False, also_dry
     desc["photos_have_water"] = not dry
     meta_path = os.path.join(out, "survey.json")
     if os.path.isfile(meta_path):
-        with open(meta_path, encoding="utf-8") as fh:
-            old = json.load(fh)
+        old = read_json(meta_path)
         if {k: old.get(k) for k in desc} != json.loads(json.dumps(desc)):
             raise SettingsError(f"{out} holds a different simulated block (survey.json differs): "
                                 "choose another folder or delete it")
@@ -55,8 +54,7 @@ def simulate(out: str, plan: FlightPlan, ior: float, dry: bool = False, also_dry
     truth = survey.terrain.raster(survey.extent, plan.gsd)
     write_geotiff(truth, os.path.join(out, "truth_dsm.tif"))
     write_checkpoints(os.path.join(out, "checkpoints.csv"), check_points(survey.terrain, block, checkpoints, plan.seed))
-    with atomic_path(meta_path, ".json") as tmp, open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(desc, fh, indent=1)
+    write_json(meta_path, desc, sort_keys=False)
     jobs = [("photos", not dry)] + ([("photos_dry", False)] if also_dry and not dry else [])
     total = len(block.images) * len(jobs)
     done = 0

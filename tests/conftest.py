@@ -17,7 +17,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture
 def run_cli(capsys):
     """Run ``bathywarp ARGS`` in-process; returns (status, stdout, stderr)."""
-    from bathywarp.core.cli import main
+    from bathywarp.cli import main
 
     def _run(*args: str):
         code = main(list(args))
@@ -37,7 +37,7 @@ def sim_block(tmp_path_factory):
 
     Set BATHYWARP_TEST_BLOCK to a folder to keep it between sessions.
     """
-    from bathywarp.core.cli import main
+    from bathywarp.cli import main
 
     keep = os.environ.get("BATHYWARP_TEST_BLOCK")
     out = keep or str(tmp_path_factory.mktemp("block") / "sim")

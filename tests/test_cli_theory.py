@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from bathywarp.core.cli import build_parser
+from bathywarp.cli import build_parser
 from bathywarp.core.theory import theory_map
 
 PAPER = ["theory", "--focal-mm", "4.3", "--pixel-um", "1.55", "--format", "4000x3000", "--height", "100",

@@ -1,0 +1,242 @@
+"""The correction verbs: ``warp`` and ``dsm`` (the two halves of an iteration) and ``correct`` (the loop)."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from ..core.errors import BathywarpError
+from .flags import (Formatter, add_block_flags, add_limits, add_matching, add_water, block_from, check_out, ior_from,
+                    load_dsm_for, wrap)
+
+PROG = "bathywarp"
+
+
+def add_warp(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "warp", formatter_class=Formatter, help="warp photos into the photos they would be without water",
+        description=wrap("""
+            Warp every photo of the block into the photo it would have been without the
+            water (Skarlatos & Agrafiotis 2018, section 2.2). On a grid every --step
+            pixels the photo's rays are cast onto --dsm; pixels whose ray lands above the
+            water do not move. Submerged ones move:
+              paper  radially from the principal point by c_air/c_mixed (Eq. 12), with
+                     the air/water shares of the ray taken from the point's depth;
+              snell  to the straight projection of the point the refracted ray reaches
+                     on the DSM (strict; with the true seabed the result equals a photo
+                     taken without water).
+            The grid map is inverted for resampling (round-trip residual reported) and
+            the photo resampled bicubically; pixels with no source stay black. Outputs
+            keep the name, size, format and bit depth of the input (JPEG: Exif, XMP and
+            ICC carried over); a photo with no submerged pixel is copied unchanged.
+            Rays that miss the DSM leave their pixels as they are and are counted.
+            Finished photos are kept: rerunning resumes."""),
+        epilog=wrap("""
+            example:
+              bathywarp warp --images photos --cameras sparse/0 --dsm dsm.tif \\
+                  --water-level 0 --ior 1.34 --mode snell --out warped"""))
+    add_block_flags(p)
+    add_water(p)
+    p.add_argument("--mode", choices=("paper", "snell"), default="snell", help="warp model (default snell)")
+    p.add_argument("--step", type=int, default=16, metavar="PX", help="grid step in whole pixels (default 16)")
+    p.add_argument("--jpeg-quality", type=int, default=95, metavar="Q", help="quality of warped JPEGs (default 95)")
+    p.add_argument("--threads", type=int, metavar="N", help="photos warped at once (default: up to 4)")
+    add_limits(p)
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="folder for the warped photos (created; never the photos folder or inside it)")
+    p.add_argument("--json", action="store_true", help="print the per-photo statistics as JSON on the last line")
+    p.set_defaults(func=_run_warp)
+
+
+def _run_warp(args: argparse.Namespace) -> dict:
+    from ..core.photowarp import WarpSettings, warp_block
+    from ..core.pipeline import check_block, check_overlap, check_threads
+    from ..core.progress import ProgressBar
+    from ..core.raycast import RaycastGrid
+    from ..core.runlock import FolderLock
+    from ..core.surface import WaterSurface
+
+    settings = WarpSettings(args.mode, args.step, args.jpeg_quality)
+    settings.check()
+    check_threads(args.threads)
+    n = ior_from(args)
+    surface = WaterSurface.horizontal(args.water_level)
+    block = block_from(args)
+    settings.check(block)
+    check_block(block, args.water_level, args.max_pixels)
+    check_out(args, block, args.out)
+    dsm = load_dsm_for(args.dsm, args, block.origin)
+    check_overlap(dsm, block, args.dsm)
+    with FolderLock(args.out):
+        stats = warp_block(block, RaycastGrid(dsm), surface, n, args.out, os.path.join(args.out, ".bathywarp"),
+                           settings, threads=args.threads, progress=None if args.json else ProgressBar("warp"))
+    no_dsm = sum(s["no_dsm"] for s in stats)
+    if not args.json:
+        moved = sum(1 for s in stats if not s["copied"])
+        print(f"{len(stats)} photos: {moved} warped, {len(stats) - moved} copied unchanged; written to {args.out}")
+        if no_dsm:
+            print(f"warning: {no_dsm} grid rays missed the DSM; their pixels were left as they are")
+    return {"photos": stats, "no_dsm": no_dsm}
+
+
+def add_dsm(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "dsm", formatter_class=Formatter, help="build a DSM from photos with known poses (embedded matcher)",
+        description=wrap("""
+            Build a DSM on the CPU from photos with known cameras: pairs with useful
+            baselines and overlap are rectified through the cameras' own models,
+            matched by semi-global matching (OpenCV, with left-right and uniqueness
+            checks) and triangulated; each pair's points are reduced to one height per
+            cell and fused across pairs by the median; outliers against the local
+            median are dropped and only small holes are filled.
+
+            With --refraction the matches are triangulated with refracted rays
+            (intersected with the water plane, bent by Snell's law, intersected again):
+            the direct, one-pass correction of the seabed."""),
+        epilog=wrap("""
+            examples:
+              bathywarp dsm --images photos --cameras sparse/0 --out dsm.tif
+              bathywarp dsm --images photos --cameras cameras.xml --out seabed.tif \\
+                  --refraction --water-level 0 --ior 1.34"""))
+    add_block_flags(p, dsm=None)
+    p.add_argument("--out", required=True, metavar="FILE", help="output GeoTIFF")
+    add_matching(p)
+    p.add_argument("--refraction", action="store_true", help="triangulate with refracted rays (needs water level, n)")
+    add_water(p, required=False)
+    p.add_argument("--json", action="store_true", help="print the statistics as JSON on the last line")
+    p.set_defaults(func=_run_dsm)
+
+
+def _run_dsm(args: argparse.Namespace) -> dict:
+    from ..core.dsm import build_dsm
+    from ..core.io_geotiff import write_geotiff
+    from ..core.progress import ProgressBar
+    from ..core.surface import WaterSurface
+
+    from ..core.pipeline import check_block, check_threads
+
+    check_threads(args.threads)
+    if args.cell is not None and not args.cell > 0:
+        raise BathywarpError(f"--cell {args.cell} must be a positive number of metres")
+    block = block_from(args)
+    check_block(block, args.water_level if args.refraction else None, args.max_pixels)
+    check_out(args, block, args.out)
+    surface = n = None
+    if args.refraction:
+        if args.water_level is None:
+            raise BathywarpError("--refraction needs --water-level")
+        n = ior_from(args)
+        surface = WaterSurface.horizontal(args.water_level)
+        surface.check_cameras_above(block.centres, block.names)
+    res = build_dsm(block, cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None, surface=surface,
+                    ior=n, threads=args.threads, progress=None if args.json else ProgressBar("match"))
+    o = block.origin
+    write_geotiff(res.raster.shifted(o[0], o[1], o[2]), args.out)
+    st = res.stats()
+    if not args.json:
+        print(f"{st['pairs']} pairs, {st['points']} points, {st['valid_cells']}/{st['cells']} cells of "
+              f"{res.raster.cell:.3f} m; written to {args.out}")
+    return st
+
+
+def add_correct(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "correct", formatter_class=Formatter, help="the iterative refraction correction (warp, rebuild the DSM, repeat)",
+        description=wrap("""
+            Run the iterative photo-warp correction (Skarlatos & Agrafiotis 2018, Fig. 9):
+            the provisional DSM (--dsm, or matched from the original photos) is used to
+            warp every original photo; a new DSM is matched from the warped photos; and
+            again, until the mean absolute change of the submerged DSM falls below
+            --tolerance or after --iterations. --mode direct instead matches the
+            originals once with refracted rays.
+
+            Writes OUT/iter_00/dsm.tif, then OUT/iter_kk/{images/, dsm.tif, stats.json}
+            for each iteration, and OUT/report.json. Rerunning the same command resumes:
+            finished iterations and photos are kept. The loop watches itself: when the
+            submerged change grows twice in a row, or the DSM loses more than half of
+            iteration 0's cells, it stops, marks the run "diverged" and keeps the best
+            iteration as the final DSM (the smallest change, or the best seabed RMSE
+            against --reference); --keep-going runs every iteration regardless.
+
+            With --dsm-source external the run stops after an iteration's photos are
+            written with their cameras (COLMAP and Metashape XML, see iter_kk/README.txt);
+            build a DSM elsewhere and rerun with --resume-with DSM.tif."""),
+        epilog=wrap("""
+            examples:
+              bathywarp correct --images photos --cameras sparse/0 --water-level 0 \\
+                  --salinity 35 --temperature 20 --out run
+              bathywarp correct --images photos --cameras cameras.xml --dsm dsm.tif \\
+                  --water-level 0 --ior 1.34 --mode paper --iterations 3 --out run
+              bathywarp correct ... --dsm-source external --out run     (then)
+              bathywarp correct ... --dsm-source external --out run --resume-with dem1.tif"""))
+    add_block_flags(p, dsm="optional")
+    add_water(p)
+    p.add_argument("--mode", choices=("paper", "snell", "direct"), default="snell", help="correction (default snell)")
+    p.add_argument("--iterations", type=int, default=4, metavar="K", help="most iterations (default 4)")
+    p.add_argument("--tolerance", type=float, metavar="M",
+                   help="stop when the submerged DSM's mean absolute change is below M metres (default: the GSD)")
+    p.add_argument("--step", type=int, default=16, metavar="PX", help="warp grid step in whole pixels (default 16)")
+    p.add_argument("--relaxation", type=float, default=1.0, metavar="W",
+                   help="over-relax the seabed update: DSM_k = DSM_k-1 + W*(matched - DSM_k-1); 1 (default) is the "
+                        "paper's plain iteration; 1.5 needed one or two iterations where 1 needs three on the "
+                        "benchmark blocks")
+    p.add_argument("--dsm-source", choices=("embedded", "external"), default="embedded",
+                   help="who builds each iteration's DSM (default embedded)")
+    p.add_argument("--resume-with", metavar="DSM", help="the external DSM of the iteration the run waits for")
+    p.add_argument("--reference", metavar="FILE", help="a true surface to report each iteration's accuracy against")
+    p.add_argument("--keep-going", action="store_true",
+                   help="run every iteration even when the loop diverges (the submerged change grows twice in a "
+                        "row, or the DSM loses half its cells); by default it stops and keeps the best iteration")
+    add_matching(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="run folder (created; rerun to resume)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON on the last line")
+    p.set_defaults(func=_run_correct)
+
+
+def _run_correct(args: argparse.Namespace) -> dict:
+    from ..core.pipeline import CorrectionSettings, run_correction, validate
+    from ..core.progress import ProgressBar
+
+    settings = CorrectionSettings(water_level=args.water_level, ior=ior_from(args), mode=args.mode,
+                                  iterations=args.iterations, tolerance=args.tolerance, step=args.step,
+                                  cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None,
+                                  dsm_source=args.dsm_source, threads=args.threads, relaxation=args.relaxation,
+                                  stop_on_divergence=not args.keep_going)
+    settings.check()
+    block = block_from(args)
+    validate(block, settings, {"--dsm": args.dsm, "--resume-with": args.resume_with, "--reference": args.reference},
+             args.max_pixels, args.max_cells)
+    check_out(args, block, args.out)
+    reference = load_dsm_for(args.reference, args, block.origin) if args.reference else None
+    rep = run_correction(block, args.out, settings, provisional_dsm=args.dsm, resume_with=args.resume_with,
+                         reference=reference, progress=None if args.json else ProgressBar("correct"),
+                         max_pixels=args.max_pixels, max_cells=args.max_cells)
+    if not args.json:
+        print(format_report(rep))
+    if rep.get("diverged"):
+        print(f"{PROG} correct: warning: the loop diverged; the final DSM is iteration {rep['best_iteration']}'s "
+              f"({rep['final_dsm']})", file=sys.stderr)
+    for note in rep.get("notes", []):
+        print(f"{PROG} correct: note: {note}", file=sys.stderr)
+    return rep
+
+
+def format_report(rep: dict) -> str:
+    """The per-iteration table of a correction report, for people."""
+    lines = [f"{'iter':>4} {'mean change':>12} {'mean |chg|':>11} {'RMS chg':>9} {'valid':>6}"
+             + ("  seabed RMSE (m / GSD)   ME (m)" if any("accuracy" in it for it in rep["iterations"]) else "")]
+    for it in rep["iterations"]:
+        ch = it.get("change") or {}
+        f = lambda v: f"{v:12.4f}" if isinstance(v, float) else f"{'-':>12}"  # noqa: E731
+        row = f"{it['iteration']:>4} {f(ch.get('mean'))} {f(ch.get('mean_abs'))[1:]} {f(ch.get('rms'))[3:]} " \
+              f"{it.get('valid_share', 0) * 100:5.1f}%"
+        acc = (it.get("accuracy") or {}).get("seabed")
+        if acc and "rmse" in acc:
+            row += f"  {acc['rmse']:8.4f} / {acc.get('rmse_gsd', float('nan')):5.2f}     {acc['me']:+.4f}"
+        lines.append(row)
+    lines.append(f"status: {rep['status']}")
+    if rep.get("final_dsm"):
+        lines.append(f"final DSM: {rep['final_dsm']}")
+    return "\n".join(lines)
+
+

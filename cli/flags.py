@@ -1,0 +1,109 @@
+"""The flags several verbs share: the block, the water and its index, matching, size limits, outputs."""
+from __future__ import annotations
+
+import argparse
+import textwrap
+
+from ..core.errors import BathywarpError
+from ..core.limits import DEFAULT_MAX_CELLS, DEFAULT_MAX_PIXELS
+
+
+class Formatter(argparse.RawDescriptionHelpFormatter):
+    def __init__(self, prog: str) -> None:
+        super().__init__(prog, max_help_position=34, width=92)
+
+
+def wrap(text: str) -> str:
+    return textwrap.dedent(text).strip("\n")
+
+
+
+def parse_format(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise BathywarpError(f"--format {text!r} is not WIDTHxHEIGHT in pixels") from None
+    return w, h
+
+
+def add_block_flags(p: argparse.ArgumentParser, dsm: str | None = "required") -> None:
+    g = p.add_argument_group("block")
+    g.add_argument("--images", required=True, metavar="DIR", help="folder of the original photos (never modified)")
+    g.add_argument("--cameras", required=True, metavar="PATH",
+                   help="COLMAP model folder (binary or text) or Metashape camera XML")
+    if dsm == "required":
+        g.add_argument("--dsm", required=True, metavar="FILE", help="DSM: GeoTIFF, ESRI ASCII grid, PLY or XYZ")
+    elif dsm == "optional":
+        g.add_argument("--dsm", metavar="FILE",
+                       help="provisional DSM (GeoTIFF, ASCII grid, PLY, XYZ); default: matched from the photos")
+
+
+def add_limits(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("size limits (checked before anything is decoded)")
+    g.add_argument("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, metavar="N",
+                   help=f"most pixels a photo or camera may have (default {DEFAULT_MAX_PIXELS:,})")
+    g.add_argument("--max-cells", type=int, default=DEFAULT_MAX_CELLS, metavar="N",
+                   help=f"most cells a DSM or rasterised cloud may have (default {DEFAULT_MAX_CELLS:,})")
+
+
+def load_dsm_for(path: str, args: argparse.Namespace, origin=None):
+    from ..core.loaders import load_dsm
+
+    return load_dsm(path, origin=origin, max_cells=getattr(args, "max_cells", DEFAULT_MAX_CELLS))
+
+
+def add_water(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--water-level", type=float, required=required, metavar="Z",
+                   help="height of the water surface, in the block's coordinates")
+    add_ior(p)
+
+
+def add_matching(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("dense matching")
+    g.add_argument("--cell", type=float, metavar="M", help="DSM cell size in metres (default: the photos' GSD)")
+    g.add_argument("--z-range", type=float, nargs=2, metavar=("ZMIN", "ZMAX"),
+                   help="heights the ground spans (default: estimated from feature matches)")
+    g.add_argument("--threads", type=int, metavar="N", help="worker threads (default: up to 4)")
+    add_limits(p)
+
+
+def block_from(args: argparse.Namespace):
+    from ..core.loaders import load_cameras
+
+    return load_cameras(args.cameras, args.images)
+
+
+def check_out(args: argparse.Namespace, block, out: str | None, flag: str = "--out", **more: str | None) -> None:
+    """Refuse an output that is, or lies inside, one of this verb's inputs (real paths compared)."""
+    from ..core.outputs import check_output
+
+    inputs = {"--images": getattr(args, "images", None), "--cameras": block.source if block else None,
+              "--dsm": getattr(args, "dsm", None) if isinstance(getattr(args, "dsm", None), str) else None,
+              "--reference": getattr(args, "reference", None), "--checkpoints": getattr(args, "checkpoints", None),
+              "--resume-with": getattr(args, "resume_with", None), **more}
+    check_output(out, inputs, flag)
+
+
+def add_ior(p: argparse.ArgumentParser, default: float | None = None) -> None:
+    g = p.add_argument_group("refractive index (either --ior, or salinity/temperature/wavelength)")
+    g.add_argument("--ior", type=float, metavar="N", help="refractive index of the water (1.0-1.6)"
+                   + (f"; default {default}" if default is not None else ""))
+    p.set_defaults(ior_default=default)
+    g.add_argument("--salinity", type=float, metavar="S", help="salinity, PSU")
+    g.add_argument("--temperature", type=float, metavar="T", help="temperature, deg C")
+    g.add_argument("--wavelength", type=float, default=550.0, metavar="NM", help="wavelength, nm (default 550)")
+
+
+def ior_from(args: argparse.Namespace) -> float:
+    from ..core.refraction import check_ior, refractive_index
+
+    if args.ior is not None:
+        if args.salinity is not None or args.temperature is not None:
+            raise BathywarpError("give either --ior or --salinity/--temperature, not both")
+        return check_ior(args.ior)
+    if args.salinity is None and args.temperature is None and getattr(args, "ior_default", None) is not None:
+        return check_ior(args.ior_default)
+    if args.salinity is None or args.temperature is None:
+        raise BathywarpError("the refractive index is needed: --ior N, or --salinity S --temperature T")
+    return check_ior(refractive_index(args.salinity, args.temperature, args.wavelength))
+

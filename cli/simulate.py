@@ -1,0 +1,98 @@
+"""``simulate``: a ground-truth survey rendered through water by Cycles (needs bpy)."""
+from __future__ import annotations
+
+import argparse
+
+from ..core.errors import BathywarpError
+from .flags import Formatter, add_ior, ior_from, parse_format, wrap
+
+
+def add_simulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "simulate", formatter_class=Formatter, help="render a ground-truth survey through water with Cycles",
+        description=wrap("""
+            Render a through-water survey block with Blender Cycles: a textured beach
+            and seabed of analytic shape (land --land-height above the water, sloping to
+            --max-depth below it, with mounds and a ripple) under a water plane with a
+            Refraction BSDF (IOR n, roughness 0), photographed by a nadir lawnmower
+            flight (strips along +y, alternating, small random attitude noise).
+            The photos are ground truth through real refraction: use them to test a
+            correction, and --dry (or --also-dry) for the same photos without water.
+
+            Writes OUT/photos/, OUT/photos_dry/ (--also-dry), OUT/colmap/ (true cameras,
+            COLMAP binary), OUT/cameras.xml (Metashape), OUT/truth_dsm.tif (the true
+            surface), OUT/checkpoints.csv (id,x,y,z on seabed and land) and
+            OUT/survey.json (water level, n, GSD, every setting). Rerunning the same
+            command renders only missing photos. Needs bpy: run it with Blender
+            (blender --command bathywarp simulate ...) or with the bpy module."""),
+        epilog=wrap("""
+            examples:
+              bathywarp simulate block --ior 1.34 --also-dry
+              bathywarp simulate small --format 480x360 --strips 2 --photos-per-strip 4 --samples 8
+              bathywarp simulate high --height 100 --water-level 2.5 --distortion=-0.05,0.01,0,0"""))
+    p.add_argument("out", metavar="OUT", help="output folder (created)")
+    g = p.add_argument_group("flight")
+    g.add_argument("--height", type=float, default=60.0, metavar="M", help="flying height above the water (default 60)")
+    g.add_argument("--overlap", type=float, default=80.0, metavar="PCT", help="forward overlap, percent (default 80)")
+    g.add_argument("--sidelap", type=float, default=60.0, metavar="PCT", help="side overlap, percent (default 60)")
+    g.add_argument("--strips", type=int, default=3, metavar="N", help="flight strips (default 3)")
+    g.add_argument("--photos-per-strip", type=int, default=6, metavar="N", help="photos per strip (default 6)")
+    g.add_argument("--attitude-noise", type=float, default=1.0, metavar="DEG",
+                   help="std. dev. of random roll/pitch/yaw, degrees (default 1)")
+    g.add_argument("--seed", type=int, default=1, metavar="S", help="random seed for terrain, attitude, texture")
+    g = p.add_argument_group("camera")
+    g.add_argument("--focal-mm", type=float, default=8.8, metavar="F", help="focal length, mm (default 8.8)")
+    g.add_argument("--sensor-mm", type=float, default=13.2, metavar="W", help="sensor width, mm (default 13.2)")
+    g.add_argument("--format", default="1000x750", metavar="WxH", help="photo size in pixels (default 1000x750)")
+    g.add_argument("--distortion", default="0,0,0,0", metavar="K1,K2,P1,P2",
+                   help="OpenCV lens distortion applied to the photos and recorded (default none)")
+    g = p.add_argument_group("scene")
+    g.add_argument("--water-level", type=float, default=0.0, metavar="Z", help="water surface height (default 0)")
+    g.add_argument("--land-height", type=float, default=3.0, metavar="M", help="highest land above the water (default 3)")
+    g.add_argument("--max-depth", type=float, default=6.0, metavar="M", help="deepest seabed below the water (default 6)")
+    g.add_argument("--checkpoints", type=int, default=40, metavar="N", help="number of check points (default 40)")
+    g.add_argument("--dry", action="store_true", help="render without water into OUT/photos")
+    g.add_argument("--also-dry", action="store_true", help="also render the same photos without water into OUT/photos_dry")
+    g = p.add_argument_group("render")
+    g.add_argument("--samples", type=int, default=16, metavar="N", help="Cycles samples per pixel (default 16)")
+    g.add_argument("--jpeg", type=int, default=0, metavar="Q", help="write JPEG photos of quality Q instead of PNG")
+    g.add_argument("--threads", type=int, default=0, metavar="N", help="render threads (default: all cores)")
+    add_ior(p, default=1.34)
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
+    p.set_defaults(func=_run_simulate)
+
+
+def _run_simulate(args: argparse.Namespace) -> dict:
+    import importlib.util
+
+    from ..core.scene import FlightPlan
+
+    if importlib.util.find_spec("bpy") is None:   # the renderer needs Blender; the rest of the CLI does not
+        raise BathywarpError("simulate renders with Blender: run 'blender --command bathywarp simulate ...' "
+                             "or install the bpy module (pip install bpy==5.0.1)")
+    from ..sim import cycles
+    from ..sim import simulate as sim
+    w, h = parse_format(args.format)
+    try:
+        dist = tuple(float(v) for v in args.distortion.split(","))
+    except ValueError:
+        dist = ()
+    if len(dist) != 4:
+        raise BathywarpError(f"--distortion {args.distortion!r} is not K1,K2,P1,P2")
+    plan = FlightPlan(height=args.height, overlap=args.overlap, sidelap=args.sidelap, strips=args.strips,
+                      photos_per_strip=args.photos_per_strip, focal_mm=args.focal_mm, sensor_mm=args.sensor_mm,
+                      width=w, height_px=h, water_level=args.water_level, attitude_sigma_deg=args.attitude_noise,
+                      seed=args.seed, distortion=dist)
+    settings = cycles.RenderSettings(samples=args.samples, threads=args.threads, jpeg_quality=args.jpeg)
+    from ..core.progress import ProgressBar
+
+    bar = None if args.json else ProgressBar("render")
+    res = sim.simulate(args.out, plan, ior_from(args), dry=args.dry, also_dry=args.also_dry,
+                       land_height=args.land_height, max_depth=args.max_depth, checkpoints=args.checkpoints,
+                       settings=settings, progress=bar)
+    if not args.json:
+        print(f"{res['photos']} photos per folder ({', '.join(res['folders'])}), GSD {res['gsd']:.3f} m, "
+              f"water at {res['water_level']:g}, n = {res['ior']:.4f}; written to {args.out}")
+    return res
+
+

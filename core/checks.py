@@ -1,0 +1,68 @@
+"""Checks before any work: the block, the settings against it, DSMs against the photos.
+
+:func:`validate` is the one validation the CLI, the add-on and scripts share; it
+reads nothing large and writes nothing.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .block import Block, footprint_extent
+from .camera import ground_points
+from .errors import InputError, SettingsError
+from .limits import DEFAULT_MAX_CELLS, DEFAULT_MAX_PIXELS, check_pixels
+from .raster import Raster
+from .settings import CorrectionSettings
+from .surface import WaterSurface
+
+
+def validate(block: Block, settings: CorrectionSettings, dsms: dict[str, str | None] | None = None,
+             max_pixels: int = DEFAULT_MAX_PIXELS, max_cells: int = DEFAULT_MAX_CELLS) -> None:
+    """Everything that can be checked before any work or any write, for the CLI, the add-on and scripts.
+
+    The settings, the photos (present, cameras of a sane size, above the water), the
+    warp grid against the photo size, the DSM grid against ``max_cells`` and the
+    DSM files named in ``dsms`` (flag → path) exist.
+    """
+    settings.check()
+    check_block(block, settings.water_level, max_pixels)
+    if settings.mode != "direct":
+        settings.warp.check(block)
+    if settings.cell is not None:
+        x0, x1, y0, y1 = footprint_extent(block, settings.water_level, margin=0.0)
+        cells = (x1 - x0) * (y1 - y0) / settings.cell ** 2
+        if cells > max_cells:
+            raise SettingsError(f"--cell {settings.cell:g} m gives about {cells:,.0f} DSM cells over the block's "
+                                f"{x1 - x0:.0f} x {y1 - y0:.0f} m, over the limit of {max_cells:,} (--max-cells)")
+    for flag, path in (dsms or {}).items():
+        if path is not None and not os.path.isfile(path):
+            raise InputError(path, f"{flag}: DSM file does not exist")
+
+
+def check_block(block: Block, water_level: float | None, max_pixels: int = DEFAULT_MAX_PIXELS) -> None:
+    """Photos present, every camera within ``max_pixels``, every camera above the water (when there is one)."""
+    missing = [im.name for im in block.images if not im.path]
+    if missing:
+        raise InputError(block.source, f"{len(missing)} photo(s) not found, e.g. {missing[0]}")
+    for cid, cam in block.cameras.items():
+        check_pixels(block.source, cam.width, cam.height, max_pixels, what=f"camera {cid}")
+    if water_level is not None:
+        WaterSurface.horizontal(water_level).check_cameras_above(block.centres, block.names)
+
+
+def check_overlap(raster: Raster, block: Block, path: str) -> float:
+    """Refuse a DSM with no valid cell under the photos; returns the share of footprint samples it covers."""
+    z = float(np.nanmedian(raster.data)) if raster.valid.any() else 0.0
+    pts = np.concatenate([ground_points(block.camera_of(im), im.pose, z, max(2, max(block.camera_of(im).width,
+                          block.camera_of(im).height) // 16)) for im in block.images])
+    share = float(np.isfinite(raster.sample_nearest(pts[:, 0], pts[:, 1])).mean())
+    if share == 0.0:
+        x0, x1, y0, y1 = raster.extent
+        bx0, bx1, by0, by1 = footprint_extent(block, z, margin=0.0)
+        raise InputError(path, f"the DSM does not overlap the photos' footprints: no valid cell of its "
+                         f"{x0:.1f}..{x1:.1f} x {y0:.1f}..{y1:.1f} lies under the photos' {bx0:.1f}..{bx1:.1f} x "
+                         f"{by0:.1f}..{by1:.1f} (block frame); another coordinate system, or the block's origin "
+                         "not applied?")
+    return share

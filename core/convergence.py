@@ -1,0 +1,31 @@
+"""When the loop stops: converged, diverged, and which iteration to keep."""
+from __future__ import annotations
+
+
+def divergence(iterations: list[dict]) -> str | None:
+    """Why the loop should stop as diverged, or None.
+
+    The submerged mean absolute change grew twice in a row, or the DSM's valid share
+    fell below half of iteration 0's (the matcher no longer finds the seabed).
+    """
+    v0 = iterations[0].get("valid_share")
+    last = iterations[-1]
+    if v0 and last["iteration"] > 0 and last.get("valid_share", v0) < 0.5 * v0:
+        return (f"iteration {last['iteration']}'s DSM covers {100 * last['valid_share']:.1f}% of its grid, "
+                f"less than half of iteration 0's {100 * v0:.1f}%")
+    ch = [(it.get("change") or {}).get("mean_abs") for it in iterations[1:]]
+    if len(ch) >= 3 and all(c is not None for c in ch[-3:]) and ch[-1] > ch[-2] > ch[-3]:
+        return (f"the submerged mean change grew twice in a row ({ch[-3]:.4f}, {ch[-2]:.4f}, {ch[-1]:.4f} m)")
+    return None
+
+
+def best_iteration(iterations: list[dict]) -> int:
+    """The iteration to keep when the loop diverged: the best seabed RMSE against the reference when
+    there is one, otherwise the smallest submerged change."""
+    acc = [(it["accuracy"]["seabed"]["rmse"], it["iteration"]) for it in iterations
+           if (it.get("accuracy") or {}).get("seabed", {}).get("rmse") is not None]
+    if acc:
+        return min(acc)[1]
+    ch = [((it.get("change") or {}).get("mean_abs"), it["iteration"]) for it in iterations[1:]]
+    ch = [c for c in ch if c[0] is not None]
+    return min(ch)[1] if ch else iterations[-1]["iteration"]

@@ -1,0 +1,73 @@
+"""The correction's settings, each checked on its own, and their defaults in one place.
+
+:data:`DEFAULTS` is the one source of every default: the dataclass fields, the CLI
+flags and the add-on's properties all read it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import SettingsError
+from .matcher import MatchSettings
+from .photowarp import WarpSettings
+from .refraction import check_ior
+from .surface import WaterSurface
+
+MODES = ("paper", "snell", "direct")
+
+#: Every default of the correction, shared by the settings, the CLI and the add-on.
+DEFAULTS = {"mode": "snell", "iterations": 4, "step": 16, "dsm_source": "embedded", "jpeg_quality": 95,
+            "relaxation": 1.0, "stop_on_divergence": True}
+
+
+@dataclass(frozen=True)
+class CorrectionSettings:
+    water_level: float
+    ior: float
+    mode: str = DEFAULTS["mode"]
+    iterations: int = DEFAULTS["iterations"]
+    tolerance: float | None = None       # metres; default: the GSD
+    step: int = DEFAULTS["step"]
+    cell: float | None = None
+    z_range: tuple[float, float] | None = None
+    dsm_source: str = DEFAULTS["dsm_source"]
+    threads: int | None = None
+    jpeg_quality: int = DEFAULTS["jpeg_quality"]
+    relaxation: float = DEFAULTS["relaxation"]             # 1: the paper's plain iteration; > 1 over-relaxes the seabed update
+    stop_on_divergence: bool = DEFAULTS["stop_on_divergence"]   # stop when the loop runs away (convergence.py)
+    match: MatchSettings = field(default_factory=MatchSettings)  # the dense matcher's settings, recorded too
+
+    def check(self) -> None:
+        """Every setting on its own, before any work (the block-dependent checks: :func:`validate`)."""
+        if self.mode not in MODES:
+            raise SettingsError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        check_ior(self.ior)
+        WaterSurface.horizontal(self.water_level)
+        if self.iterations < 1:
+            raise SettingsError(f"iterations must be at least 1, got {self.iterations}")
+        if self.tolerance is not None and not (np.isfinite(self.tolerance) and self.tolerance >= 0):
+            raise SettingsError(f"--tolerance {self.tolerance} must be a finite number of metres, 0 or more")
+        if self.dsm_source not in ("embedded", "external"):
+            raise SettingsError(f"DSM source must be 'embedded' or 'external', got {self.dsm_source!r}")
+        if not 0.5 <= self.relaxation <= 2.0:
+            raise SettingsError(f"relaxation {self.relaxation} must be between 0.5 and 2")
+        if self.dsm_source == "external" and self.mode == "direct":
+            raise SettingsError("direct mode matches the photos itself: it needs the embedded DSM source")
+        if self.cell is not None and not (np.isfinite(self.cell) and self.cell > 0):
+            raise SettingsError(f"--cell {self.cell} must be a positive number of metres")
+        if self.z_range is not None and not (np.all(np.isfinite(self.z_range)) and self.z_range[0] < self.z_range[1]):
+            raise SettingsError(f"--z-range {self.z_range[0]} {self.z_range[1]} must be two finite heights, "
+                                "the lower first")
+        check_threads(self.threads)
+        self.warp.check()
+
+    @property
+    def warp(self) -> WarpSettings:
+        return WarpSettings(self.mode if self.mode != "direct" else "snell", self.step, self.jpeg_quality)
+
+
+def check_threads(threads: int | None) -> None:
+    if threads is not None and not 1 <= threads <= 1024:
+        raise SettingsError(f"--threads {threads} must be between 1 and 1024")
