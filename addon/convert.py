@@ -17,6 +17,7 @@ from ..core.block import Block
 from ..core.camera import Camera
 from ..core.meshgrid import auto_stride, raster_mesh
 from ..core.raster import Raster
+from ..core.runfolder import RunFolder
 from ..core.viz import surface_colours
 
 CAMERAS_COLLECTION = "Bathywarp cameras"
@@ -274,7 +275,7 @@ def load_run(scene: bpy.types.Scene, report: dict, out_dir: str) -> None:
     s.iterations_done.clear()
     for it in report["iterations"]:
         k = int(it["iteration"])
-        path = os.path.join(out_dir, f"iter_{k:02d}", "dsm.tif")
+        path = RunFolder(out_dir).dsm(k)
         coll = iteration_collection(scene, k)
         clear_collection(coll)
         raster = load_raster(path, origin)

@@ -4,6 +4,8 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
+from ..core.settings import DEFAULTS
+
 
 def _water_presets(self, context):
     from ..core.presets import water_presets
@@ -83,17 +85,17 @@ class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
     wavelength: FloatProperty(name="Wavelength (nm)", default=550.0, min=380.0, max=750.0, update=_on_ior_source)
     preset: EnumProperty(name="Preset", items=_water_presets, update=_on_ior_source)
     # Correction
-    mode: EnumProperty(name="Mode", default="snell", items=[
+    mode: EnumProperty(name="Mode", default=DEFAULTS["mode"], items=[
         ("snell", "Snell (strict)", "Refract each ray and reproject the seabed point it reaches"),
         ("paper", "Paper (Eq. 12)", "Radial move by c_air/c_mixed, Skarlatos & Agrafiotis (2018)"),
         ("direct", "Direct", "Match the original photos once with refracted rays")])
-    iterations: IntProperty(name="Iterations", default=4, min=1, max=20)
-    step: IntProperty(name="Grid step (px)", default=16, min=2, max=256)
-    relaxation: FloatProperty(name="Relaxation", default=1.0, min=0.5, max=2.0,
+    iterations: IntProperty(name="Iterations", default=DEFAULTS["iterations"], min=1, max=20)
+    step: IntProperty(name="Grid step (px)", default=DEFAULTS["step"], min=2, max=256)
+    relaxation: FloatProperty(name="Relaxation", default=DEFAULTS["relaxation"], min=0.5, max=2.0,
                               description="1: the paper's plain iteration; 1.5 converges in fewer iterations")
     tolerance: FloatProperty(name="Tolerance", unit="LENGTH", default=0.0, min=0.0, precision=4,
                              description="Stop when the mean absolute change falls below this (0: the GSD)")
-    dsm_source: EnumProperty(name="DSM source", items=[
+    dsm_source: EnumProperty(name="DSM source", default=DEFAULTS["dsm_source"], items=[
         ("embedded", "Embedded matcher", "Bathywarp's own dense matcher builds every iteration's DSM"),
         ("external", "External", "Stop after each iteration's photos; rebuild the DSM elsewhere")])
     resume_with: StringProperty(name="External DSM", subtype="FILE_PATH",

@@ -34,6 +34,7 @@ from bathywarp.core.imagecompare import fixed_point_offsets
 from bathywarp.core.loaders import load_cameras, load_dsm
 from bathywarp.core.photowarp import WarpSettings, warp_block
 from bathywarp.core.pipeline import CorrectionSettings, run_correction
+from bathywarp.core.runfolder import RunFolder
 from bathywarp.core.raycast import RaycastGrid
 from bathywarp.core.surface import WaterSurface
 
@@ -91,17 +92,18 @@ def bench_block(block_dir: str, iterations: int) -> dict:
     runs = os.path.join(block_dir, "bench")
     timings = {}
     t = time.perf_counter()
-    snell = run_correction(wet, os.path.join(runs, "snell"), CorrectionSettings(zw, n, "snell", iterations, 0.0),
-                           reference=truth)
+    snell = run_correction(wet, os.path.join(runs, "snell"), CorrectionSettings(zw, n, "snell", iterations, 0.0,
+                                                                             stop_on_divergence=False), reference=truth)
     timings["snell"] = round(time.perf_counter() - t, 1)
-    provisional = os.path.join(runs, "snell", "iter_00", "dsm.tif")
+    provisional = RunFolder(os.path.join(runs, "snell")).dsm(0)
     dsm0 = load_dsm(provisional)
     res["rows"].append(row("uncorrected", 0, compare_surfaces(dsm0, truth, zw, gsd=gsd)))
     scaled = apply_factor(dsm0, zw, 1.34)[0]
     res["rows"].append(row("depth x 1.34", 0, compare_surfaces(scaled, truth, zw, gsd=gsd)))
     for mode in ("paper", "direct"):
         t = time.perf_counter()
-        rep = run_correction(wet, os.path.join(runs, mode), CorrectionSettings(zw, n, mode, iterations, 0.0),
+        rep = run_correction(wet, os.path.join(runs, mode), CorrectionSettings(zw, n, mode, iterations, 0.0,
+                                                                                stop_on_divergence=False),
                              provisional_dsm=provisional, reference=truth)
         timings[mode] = round(time.perf_counter() - t, 1)
         if mode == "paper":
@@ -110,7 +112,7 @@ def bench_block(block_dir: str, iterations: int) -> dict:
             res["rows"].append(row("direct (refracted matching)", 1, rep["iterations"][-1]["accuracy"]))
     t = time.perf_counter()
     relaxed = run_correction(wet, os.path.join(runs, "snell_relaxed"),
-                             CorrectionSettings(zw, n, "snell", iterations, 0.0, relaxation=1.5),
+                             CorrectionSettings(zw, n, "snell", iterations, 0.0, relaxation=1.5, stop_on_divergence=False),
                              provisional_dsm=provisional, reference=truth)
     timings["snell relaxed"] = round(time.perf_counter() - t, 1)
     for name, rep in (("paper warp", paper), ("snell warp", snell), ("snell warp, relaxation 1.5", relaxed)):

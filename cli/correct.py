@@ -6,6 +6,8 @@ import os
 import sys
 
 from ..core.errors import BathywarpError
+from ..core.settings import DEFAULTS as D
+from ..core.settings import MODES
 from .flags import (Formatter, add_block_flags, add_limits, add_matching, add_water, block_from, check_out, ior_from,
                     load_dsm_for, wrap)
 
@@ -37,9 +39,11 @@ def add_warp(sub: argparse._SubParsersAction) -> None:
                   --water-level 0 --ior 1.34 --mode snell --out warped"""))
     add_block_flags(p)
     add_water(p)
-    p.add_argument("--mode", choices=("paper", "snell"), default="snell", help="warp model (default snell)")
-    p.add_argument("--step", type=int, default=16, metavar="PX", help="grid step in whole pixels (default 16)")
-    p.add_argument("--jpeg-quality", type=int, default=95, metavar="Q", help="quality of warped JPEGs (default 95)")
+    p.add_argument("--mode", choices=("paper", "snell"), default=D["mode"], help=f"warp model (default {D['mode']})")
+    p.add_argument("--step", type=int, default=D["step"], metavar="PX",
+                   help=f"grid step in whole pixels (default {D['step']})")
+    p.add_argument("--jpeg-quality", type=int, default=D["jpeg_quality"], metavar="Q",
+                   help=f"quality of warped JPEGs (default {D['jpeg_quality']})")
     p.add_argument("--threads", type=int, metavar="N", help="photos warped at once (default: up to 4)")
     add_limits(p)
     p.add_argument("--out", required=True, metavar="DIR",
@@ -171,16 +175,18 @@ def add_correct(sub: argparse._SubParsersAction) -> None:
               bathywarp correct ... --dsm-source external --out run --resume-with dem1.tif"""))
     add_block_flags(p, dsm="optional")
     add_water(p)
-    p.add_argument("--mode", choices=("paper", "snell", "direct"), default="snell", help="correction (default snell)")
-    p.add_argument("--iterations", type=int, default=4, metavar="K", help="most iterations (default 4)")
+    p.add_argument("--mode", choices=MODES, default=D["mode"], help=f"correction (default {D['mode']})")
+    p.add_argument("--iterations", type=int, default=D["iterations"], metavar="K",
+                   help=f"most iterations (default {D['iterations']})")
     p.add_argument("--tolerance", type=float, metavar="M",
                    help="stop when the submerged DSM's mean absolute change is below M metres (default: the GSD)")
-    p.add_argument("--step", type=int, default=16, metavar="PX", help="warp grid step in whole pixels (default 16)")
-    p.add_argument("--relaxation", type=float, default=1.0, metavar="W",
+    p.add_argument("--step", type=int, default=D["step"], metavar="PX",
+                   help=f"warp grid step in whole pixels (default {D['step']})")
+    p.add_argument("--relaxation", type=float, default=D["relaxation"], metavar="W",
                    help="over-relax the seabed update: DSM_k = DSM_k-1 + W*(matched - DSM_k-1); 1 (default) is the "
                         "paper's plain iteration; 1.5 needed one or two iterations where 1 needs three on the "
                         "benchmark blocks")
-    p.add_argument("--dsm-source", choices=("embedded", "external"), default="embedded",
+    p.add_argument("--dsm-source", choices=("embedded", "external"), default=D["dsm_source"],
                    help="who builds each iteration's DSM (default embedded)")
     p.add_argument("--resume-with", metavar="DSM", help="the external DSM of the iteration the run waits for")
     p.add_argument("--reference", metavar="FILE", help="a true surface to report each iteration's accuracy against")

@@ -20,6 +20,7 @@ from .io_geotiff import write_geotiff
 from .loaders import load_dsm
 from .pipeline import CorrectionSettings, run_correction
 from .progress import Progress
+from .runfolder import RunFolder
 from . import report_html as rh
 
 
@@ -33,7 +34,7 @@ def compare_methods(block: Block, out: str, water_level: float, ior: float, chec
     runs = {}
     runs["snell"] = run_correction(block, os.path.join(out, "snell"),
                                    CorrectionSettings(water_level, ior, "snell", iterations, 0.0), progress=progress)
-    provisional = os.path.join(out, "snell", "iter_00", "dsm.tif")
+    provisional = RunFolder(os.path.join(out, "snell")).dsm(0)
     for mode in ("paper", "direct"):
         runs[mode] = run_correction(block, os.path.join(out, mode),
                                     CorrectionSettings(water_level, ior, mode, iterations, 0.0),
@@ -49,9 +50,11 @@ def compare_methods(block: Block, out: str, water_level: float, ior: float, chec
                      "for its cross-validated accuracy")
     surfaces["per-point camera geometry (Dietrich 2017)"] = per_point_correction(dsm0, block, water_level, ior)[0]
     for mode in ("paper", "snell"):
-        last = runs[mode]["iterations"][-1]["iteration"]
-        surfaces[f"{mode} warp, iteration {last}"] = load_dsm(os.path.join(out, mode, f"iter_{last:02d}", "dsm.tif"), origin=o)
-    surfaces["direct refracted matching"] = load_dsm(os.path.join(out, "direct", "iter_01", "dsm.tif"), origin=o)
+        final = runs[mode]["best_iteration"]
+        surfaces[f"{mode} warp, iteration {final}"] = load_dsm(runs[mode]["final_dsm"], origin=o)
+        if runs[mode].get("diverged"):
+            notes.append(f"the {mode} loop diverged ({runs[mode]['status']})")
+    surfaces["direct refracted matching"] = load_dsm(runs["direct"]["final_dsm"], origin=o)
     rows = []
     gsd = block.mean_gsd(water_level)
     os.makedirs(os.path.join(out, "methods"), exist_ok=True)

@@ -10,6 +10,7 @@ from .errors import InputError, SettingsError
 from .evaluate import against_cloud, against_raster, at_checkpoints
 from .io_geotiff import epsg_of
 from .loaders import load_dsm
+from .runfolder import RunFolder
 from .raster import Raster
 from .profile import render_profile, sample_profile
 from .references import iter_cloud
@@ -19,10 +20,10 @@ from . import report_html as rh
 def _dsm_list(dsms: list[str], run: str | None) -> list[tuple[str, str]]:
     out = [(os.path.splitext(os.path.basename(p))[0], p) for p in dsms]
     if run:
-        its = sorted(d for d in os.listdir(run) if d.startswith("iter_") and os.path.isfile(os.path.join(run, d, "dsm.tif")))
+        its = RunFolder(run).dsms()
         if not its:
             raise InputError(run, "no iteration DSMs (iter_kk/dsm.tif) in this run folder")
-        out += [(d.replace("iter_", "iteration "), os.path.join(run, d, "dsm.tif")) for d in its]
+        out += [(f"iteration {k:02d}", path) for k, path in its]
     if not out:
         raise SettingsError("give --dsm FILE ... or --run DIR")
     return out

@@ -12,6 +12,7 @@ from .errors import InputError
 from .io_colmap import write_colmap
 from .io_geotiff import read_geotiff, write_geotiff
 from .io_metashape import write_metashape_xml
+from .runfolder import RunFolder
 
 
 def depth_map(dsm_path: str, water_level_world: float):
@@ -27,8 +28,8 @@ def export_iteration(run_dir: str, iteration: int, dest: str, block: Block, wate
 
     ``water_level`` is in the block's local frame (the block's origin is added back).
     """
-    it = os.path.join(run_dir, f"iter_{iteration:02d}")
-    dsm = os.path.join(it, "dsm.tif")
+    run = RunFolder(run_dir)
+    dsm = run.dsm(iteration)
     if not os.path.isfile(dsm):
         raise InputError(dsm, f"iteration {iteration} has no DSM (not run yet?)")
     os.makedirs(dest, exist_ok=True)
@@ -36,7 +37,7 @@ def export_iteration(run_dir: str, iteration: int, dest: str, block: Block, wate
     with atomic_path(out["dsm"], ".tif") as tmp:
         shutil.copyfile(dsm, tmp)
     write_geotiff(depth_map(dsm, water_level + float(block.origin[2])), out["depth"])
-    images = os.path.join(it, "images")
+    images = run.images(iteration)
     if photos and os.path.isdir(images):
         folder = os.path.join(dest, f"photos_{iteration:02d}")
         os.makedirs(folder, exist_ok=True)

@@ -20,6 +20,7 @@ import mathutils
 
 def main(out: str, run: str | None = None) -> None:
     import bathywarp
+    from bathywarp.core.runfolder import RunFolder
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     if not hasattr(bpy.types.Scene, "bathywarp"):
@@ -29,7 +30,7 @@ def main(out: str, run: str | None = None) -> None:
     block = os.path.join(out, "block")
     run = run or os.path.join(out, "snell")
     bpy.ops.bathywarp.import_cameras(cameras=os.path.join(block, "colmap"), photos=os.path.join(block, "photos"))
-    bpy.ops.bathywarp.import_dsm(filepath=os.path.join(run, "iter_00", "dsm.tif"))
+    bpy.ops.bathywarp.import_dsm(filepath=RunFolder(run).dsm(0))
     s.dsm_object.hide_set(True)          # the provisional DSM is iteration 0 below; keep it, hidden
     s.dsm_object.hide_render = True
     s.ior = 1.34
