@@ -32,15 +32,3 @@ def compare_surfaces(dsm: Raster, reference: Raster, water_level: float, min_dep
                 row["depth_ratio"] = float(np.median(depth_dsm / depth_true))
         out[name] = row
     return out
-
-
-def surface_change(new: Raster, old: Raster, water_level: float) -> dict:
-    """Change of the submerged DSM between two iterations (new − old, at ``new``'s cells)."""
-    prev = old.sample_at(new)
-    both = np.isfinite(prev) & np.isfinite(new.data)
-    sub = both & ((new.data < water_level) | (prev < water_level))
-    d = (new.data - prev)[sub]
-    if not d.size:
-        return {"cells": 0, "mean": None, "mean_abs": None, "rms": None}
-    return {"cells": int(d.size), "mean": float(np.mean(d)), "mean_abs": float(np.mean(np.abs(d))),
-            "rms": float(np.sqrt(np.mean(d**2)))}

@@ -1,6 +1,10 @@
 """When the loop stops: converged, diverged, and which iteration to keep."""
 from __future__ import annotations
 
+import numpy as np
+
+from .raster import Raster
+
 
 def divergence(iterations: list[dict]) -> str | None:
     """Why the loop should stop as diverged, or None.
@@ -29,3 +33,15 @@ def best_iteration(iterations: list[dict]) -> int:
     ch = [((it.get("change") or {}).get("mean_abs"), it["iteration"]) for it in iterations[1:]]
     ch = [c for c in ch if c[0] is not None]
     return min(ch)[1] if ch else iterations[-1]["iteration"]
+
+
+def surface_change(new: Raster, old: Raster, water_level: float) -> dict:
+    """Change of the submerged DSM between two iterations (new − old, at ``new``'s cells)."""
+    prev = old.sample_at(new)
+    both = np.isfinite(prev) & np.isfinite(new.data)
+    sub = both & ((new.data < water_level) | (prev < water_level))
+    d = (new.data - prev)[sub]
+    if not d.size:
+        return {"cells": 0, "mean": None, "mean_abs": None, "rms": None}
+    return {"cells": int(d.size), "mean": float(np.mean(d)), "mean_abs": float(np.mean(np.abs(d))),
+            "rms": float(np.sqrt(np.mean(d**2)))}

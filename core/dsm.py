@@ -24,10 +24,9 @@ from .errors import InputError, SettingsError
 from .intersect import intersect_lines
 from .matcher import (MatchSettings, Pair, match_pair, rectify, rectifying_rotation,
                       select_pairs, triangulate_disparity)
-from .io_pointcloud import group_median
 from .photos import check_photo_size, read_gray
 from .progress import CancelCheck, Progress, check_cancel
-from .raster import Raster
+from .raster import Raster, group_median, grow_into
 from .surface import WaterSurface
 
 
@@ -138,35 +137,6 @@ def _local_median(data: NDArray[np.float64], scale: int) -> NDArray[np.float64]:
     return med.astype(np.float64) + base
 
 
-def _grow(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int | None = None) -> None:
-    """Fill the ``todo`` cells in place, ring by ring, with the mean of their valid 3×3 neighbours."""
-    todo = todo & ~np.isfinite(data)
-    kernel = np.ones((3, 3), np.float64)
-    k = 0
-    while todo.any() and (rounds is None or k < rounds):
-        valid = np.isfinite(data)
-        total = cv2.filter2D(np.where(valid, data, 0.0), -1, kernel, borderType=cv2.BORDER_CONSTANT)
-        count = cv2.filter2D(valid.astype(np.float64), -1, kernel, borderType=cv2.BORDER_CONSTANT)
-        ready = todo & (count > 0)
-        if not ready.any():
-            break
-        data[ready] = total[ready] / count[ready]
-        todo &= ~ready
-        k += 1
-
-
-def extended(raster: Raster, cells: int) -> Raster:
-    """The raster grown outwards by up to ``cells`` cells (edge values carried out, holes closed).
-
-    For the photo warp only: rays near the edge of the matched area, and refracted rays
-    that pass under its edge, then still meet a plausible surface instead of leaving a
-    band of unmoved pixels that would bias the next DSM.
-    """
-    data = raster.data.copy()
-    _grow(data, ~np.isfinite(data), rounds=cells)
-    return raster.with_data(data)
-
-
 def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int = 64,
                    min_island_cells: int = 100) -> tuple[NDArray[np.float64], int, int]:
     """Drop outliers and islands, fill small holes; returns (data, cells dropped, cells filled).
@@ -196,7 +166,7 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
         x, y, bw, bh, area = stats[k]
         small[k] = area <= max_hole_cells and x > 0 and y > 0 and x + bw < w and y + bh < h
     fill = small[labels] & holes
-    _grow(out, fill)
+    grow_into(out, fill)
     return out, int(bad.sum()), int(fill.sum())
 
 
@@ -209,16 +179,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
     missing = [im.name for im in block.images if not im.path]
     if missing:
         raise InputError(block.source, f"photos not attached for {len(missing)} image(s), e.g. {missing[0]}")
-    notes = []
-    if z_range is None:
-        z_range = estimate_z_range(block)
-    z_lo, z_hi = float(min(z_range)), float(max(z_range))
-    pad = 0.25 * (z_hi - z_lo) + 0.5
-    if surface is not None and ior is not None:
-        # Refracted matches lie deeper than straight ones: widen the search downwards.
-        z_w = float(surface.height_at(0.0, 0.0))
-        z_lo = min(z_lo, z_w - (ior + 0.2) * max(0.0, z_w - z_lo))
-    search = (z_lo - pad, z_hi + pad)
+    (z_lo, z_hi), search = _search_heights(block, z_range, surface, ior)
     z_mid = 0.5 * (z_lo + z_hi)
     longest = max(max(block.camera_of(im).width, block.camera_of(im).height) for im in block.images)
     scale = min(1.0, settings.max_side / longest)
@@ -234,25 +195,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
     for im in block.images:             # every photo checked (header only) before any matching
         check_photo_size(im.path, block.camera_of(im))
     n_threads = threads or min(4, os.cpu_count() or 1)
-    cache: OrderedDict[int, np.ndarray] = OrderedDict()
-    lock = threading.Lock()
-    keep = 2 * n_threads + 4            # grey photos held at once: memory does not grow with the block
-
-    def gray(k: int) -> np.ndarray:
-        with lock:
-            if k in cache:
-                cache.move_to_end(k)
-                return cache[k]
-        im = block.images[k]
-        img = read_gray(im.path, block.camera_of(im))
-        if scale < 1.0:
-            # Low-pass to the matching scale (the maps sample the full-size photo).
-            img = cv2.GaussianBlur(img, (0, 0), 0.5 / scale)
-        with lock:
-            cache[k] = img
-            while len(cache) > keep:
-                cache.popitem(last=False)
-        return img
+    gray = _GreyPhotos(block, scale, keep=2 * n_threads + 4)
 
     def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
         il, ir = block.images[pair.left], block.images[pair.right]
@@ -267,9 +210,57 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
         return idx, z, len(pts)
 
     order = sorted(range(len(pairs)), key=lambda k: (pairs[k].left, pairs[k].right))
+    results = _in_order(one, [pairs[k] for k in order], n_threads, progress, cancelled)
+    data, n_out, n_fill = _fuse(results, grid)
+    notes = [f"{n_out} outlier cells dropped, {n_fill} hole cells filled"]
+    return DsmResult(grid.with_data(data), len(pairs), int(sum(r[2] for r in results)), time.perf_counter() - t0,
+                     notes)
+
+
+def _search_heights(block: Block, z_range: tuple[float, float] | None, surface: WaterSurface | None,
+                    ior: float | None) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The ground's height range, and the matcher's search range around it."""
+    if z_range is None:
+        z_range = estimate_z_range(block)
+    z_lo, z_hi = float(min(z_range)), float(max(z_range))
+    pad = 0.25 * (z_hi - z_lo) + 0.5
+    if surface is not None and ior is not None:
+        # Refracted matches lie deeper than straight ones: widen the search downwards.
+        z_w = float(surface.height_at(0.0, 0.0))
+        z_lo = min(z_lo, z_w - (ior + 0.2) * max(0.0, z_w - z_lo))
+    return (z_lo, z_hi), (z_lo - pad, z_hi + pad)
+
+
+class _GreyPhotos:
+    """The block's photos in grey at the matching scale, a bounded number held at once (an LRU)."""
+
+    def __init__(self, block: Block, scale: float, keep: int) -> None:
+        self.block, self.scale, self.keep = block, scale, keep
+        self.cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self.lock = threading.Lock()
+
+    def __call__(self, k: int) -> np.ndarray:
+        with self.lock:
+            if k in self.cache:
+                self.cache.move_to_end(k)
+                return self.cache[k]
+        im = self.block.images[k]
+        img = read_gray(im.path, self.block.camera_of(im))
+        if self.scale < 1.0:
+            # Low-pass to the matching scale (the maps sample the full-size photo).
+            img = cv2.GaussianBlur(img, (0, 0), 0.5 / self.scale)
+        with self.lock:
+            self.cache[k] = img
+            while len(self.cache) > self.keep:
+                self.cache.popitem(last=False)
+        return img
+
+
+def _in_order(work, items: list, threads: int, progress: Progress | None, cancelled: CancelCheck | None) -> list:
+    """``work`` on every item in a thread pool; results in order, progress after each, cancel between."""
     results = []
-    with ThreadPoolExecutor(max_workers=n_threads) as pool:
-        futures = [pool.submit(one, pairs[k]) for k in order]
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        futures = [pool.submit(work, it) for it in items]
         for done, fut in enumerate(futures, start=1):
             if cancelled is not None and cancelled():
                 for f in futures:
@@ -277,17 +268,18 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
                 check_cancel(cancelled, "dense matching")
             results.append(fut.result())
             if progress is not None:
-                progress(done, len(pairs), f"pair {done}")
+                progress(done, len(items), f"pair {done}")
+    return results
+
+
+def _fuse(results: list, grid: Raster) -> tuple[NDArray[np.float64], int, int]:
+    """Every pair's cell medians fused by the median per cell, then cleaned and filled."""
     idx = np.concatenate([r[0] for r in results])
     z = np.concatenate([r[1] for r in results])
-    n_points = int(sum(r[2] for r in results))
     cells, med, _ = group_median(idx, z.astype(np.float64))
     data = np.full(grid.shape[0] * grid.shape[1], np.nan)
     data[cells] = med
-    data = data.reshape(grid.shape)
-    data, n_out, n_fill = clean_and_fill(data, grid.cell)
-    notes.append(f"{n_out} outlier cells dropped, {n_fill} hole cells filled")
-    return DsmResult(grid.with_data(data), len(pairs), n_points, time.perf_counter() - t0, notes)
+    return clean_and_fill(data.reshape(grid.shape), grid.cell)
 
 
 def _rect_depth_range(block: Block, pair: Pair, search: tuple[float, float]) -> tuple[float, float]:

@@ -10,7 +10,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .errors import InputError
 from .limits import DEFAULT_MAX_CELLS, check_cells
-from .raster import Raster
+from .raster import Raster, group_median
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
               "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
@@ -218,16 +218,3 @@ def rasterise_median(points: ArrayLike, cell: float, bounds: tuple[float, float,
     keep = counts >= min_count
     out[cells[keep]] = med[keep]
     return Raster(out.reshape(rows, cols), xmin, ymax, cell, cell, crs=crs)
-
-
-def group_median(idx: NDArray[np.int64], z: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64]]:
-    """Median of ``z`` per distinct ``idx`` (one sort, no loop): (distinct idx, medians, counts)."""
-    if idx.size == 0:
-        return idx, np.zeros(0), np.zeros(0, dtype=np.int64)
-    order = np.lexsort((z, idx))
-    idx, z = idx[order], z[order]
-    starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
-    counts = np.diff(np.r_[starts, idx.size])
-    lo = starts + (counts - 1) // 2
-    hi = starts + counts // 2
-    return idx[starts], 0.5 * (z[lo] + z[hi]), counts

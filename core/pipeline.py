@@ -19,12 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .accuracy import compare_surfaces, surface_change
+from .accuracy import compare_surfaces
 from .atomic import atomic_path, read_json, write_json
 from .block import Block, BlockImage
 from .checks import check_block, check_overlap, validate
-from .convergence import best_iteration, divergence
-from .dsm import build_dsm, estimate_z_range, extended
+from .convergence import best_iteration, divergence, surface_change
+from .dsm import build_dsm, estimate_z_range
 from .errors import InputError
 from .io_colmap import write_colmap
 from .io_geotiff import write_geotiff
@@ -34,7 +34,7 @@ from .loaders import load_dsm
 from .outputs import check_output
 from .photowarp import warp_block
 from .progress import CancelCheck, Progress, check_cancel
-from .raster import Raster
+from .raster import Raster, extended
 from .raycast import RaycastGrid
 from .resume import check_or_record, fingerprint
 from .runfolder import RunFolder

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -148,3 +149,45 @@ def bilinear(data: NDArray[np.float64], col: NDArray[np.float64], row: NDArray[n
     out = top + (bottom - top) * fr
     keep = finite if inside is None else finite & inside
     return np.where(keep, out, np.nan)
+
+
+def group_median(idx: NDArray[np.int64], z: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.int64]]:
+    """Median of ``z`` per distinct ``idx`` (one sort, no loop): (distinct idx, medians, counts)."""
+    if idx.size == 0:
+        return idx, np.zeros(0), np.zeros(0, dtype=np.int64)
+    order = np.lexsort((z, idx))
+    idx, z = idx[order], z[order]
+    starts = np.flatnonzero(np.r_[True, idx[1:] != idx[:-1]])
+    counts = np.diff(np.r_[starts, idx.size])
+    lo = starts + (counts - 1) // 2
+    hi = starts + counts // 2
+    return idx[starts], 0.5 * (z[lo] + z[hi]), counts
+
+
+def grow_into(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int | None = None) -> None:
+    """Fill the ``todo`` cells in place, ring by ring, with the mean of their valid 3×3 neighbours."""
+    todo = todo & ~np.isfinite(data)
+    kernel = np.ones((3, 3), np.float64)
+    k = 0
+    while todo.any() and (rounds is None or k < rounds):
+        valid = np.isfinite(data)
+        total = cv2.filter2D(np.where(valid, data, 0.0), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        count = cv2.filter2D(valid.astype(np.float64), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        ready = todo & (count > 0)
+        if not ready.any():
+            break
+        data[ready] = total[ready] / count[ready]
+        todo &= ~ready
+        k += 1
+
+
+def extended(raster: Raster, cells: int) -> Raster:
+    """The raster grown outwards by up to ``cells`` cells (edge values carried out, holes closed).
+
+    For the photo warp only: rays near the edge of the matched area, and refracted rays
+    that pass under its edge, then still meet a plausible surface instead of leaving a
+    band of unmoved pixels that would bias the next DSM.
+    """
+    data = raster.data.copy()
+    grow_into(data, ~np.isfinite(data), rounds=cells)
+    return raster.with_data(data)

@@ -1,1 +1,2 @@
-"""Ground-truth simulation with Cycles (needs bpy: Blender or the bpy module)."""
+"""Ground truth: photos rendered through water by Cycles (cycles, simulate: need bpy) or analytically
+(analytic: no bpy), and the simulated survey they show."""

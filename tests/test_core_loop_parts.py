@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bathywarp.core.accuracy import compare_surfaces, surface_change
+from bathywarp.core.accuracy import compare_surfaces
+from bathywarp.core.convergence import surface_change
 from bathywarp.core.block import Block, BlockImage
 from bathywarp.core.camera import Camera, Pose, project
 from bathywarp.core.checkpoints import read_checkpoints, write_checkpoints

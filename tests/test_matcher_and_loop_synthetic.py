@@ -1,0 +1,93 @@
+"""The dense matcher, the pair selection and the correction loop on analytic photos, without Blender.
+
+The photos come from :mod:`bathywarp.sim.analytic` (rays through the core's own
+refraction onto the analytic beach, a procedural texture): these tests check the
+matcher and the loop's plumbing under numpy 1 and 2. The accuracy oracle for the
+physics stays the Cycles block of ``test_sim_correction.py``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bathywarp.core.accuracy import compare_surfaces
+from bathywarp.core.camera import ground_points
+from bathywarp.core.dsm import build_dsm
+from bathywarp.core.matcher import MatchSettings, select_pairs
+from bathywarp.core.pipeline import CorrectionSettings, run_correction
+from bathywarp.core.scene import FlightPlan, make_survey
+from bathywarp.core.surface import WaterSurface
+from bathywarp.sim.analytic import render_block
+
+N = 1.34
+Z_RANGE = (-6.5, 3.5)
+
+
+def _plan() -> FlightPlan:
+    return FlightPlan(height=60.0, overlap=80.0, sidelap=60.0, strips=2, photos_per_strip=4, focal_mm=8.8,
+                      sensor_mm=13.2, width=320, height_px=240, water_level=0.0, attitude_sigma_deg=0.5, seed=3)
+
+
+@pytest.fixture(scope="module")
+def survey():
+    plan = _plan()
+    sv = make_survey(plan, N)
+    return sv, sv.terrain.raster(sv.extent, plan.gsd), plan.gsd
+
+
+@pytest.fixture(scope="module")
+def dry(survey, tmp_path_factory):
+    sv, truth, gsd = survey
+    return render_block(sv.block, truth, str(tmp_path_factory.mktemp("dry")), gsd)
+
+
+@pytest.fixture(scope="module")
+def wet(survey, tmp_path_factory):
+    sv, truth, gsd = survey
+    return render_block(sv.block, truth, str(tmp_path_factory.mktemp("wet")), gsd, WaterSurface.horizontal(0.0), N)
+
+
+def test_pairs_see_every_part_of_the_ground(dry):
+    pairs = select_pairs(dry, -1.0, MatchSettings())
+    assert pairs
+    used = {i for p in pairs for i in (p.left, p.right)}
+    assert used == set(range(len(dry.images)))               # every photo takes part
+    # Every ground sample seen by two photos is covered by at least one chosen pair.
+    foot = [ground_points(dry.camera_of(im), im.pose, -1.0, 20)[:, :2] for im in dry.images]
+    lo = [f.min(axis=0) for f in foot]
+    hi = [f.max(axis=0) for f in foot]
+    samples = np.concatenate(foot)
+    inside = np.array([[np.all((s >= lo[i]) & (s <= hi[i])) for i in range(len(foot))] for s in samples])
+    twice = inside.sum(axis=1) >= 2
+    covered = np.array([any(inside[k, p.left] and inside[k, p.right] for p in pairs) for k in np.flatnonzero(twice)])
+    assert covered.mean() > 0.95, covered.mean()
+
+
+def test_dense_matcher_recovers_the_dry_surface(dry, survey):
+    _, truth, gsd = survey
+    res = build_dsm(dry, z_range=Z_RANGE)
+    acc = compare_surfaces(res.raster, truth, 0.0, gsd=gsd)
+    print(f"dry matcher: seabed RMSE {acc['seabed']['rmse_gsd']:.2f} GSD, land {acc['land']['rmse_gsd']:.2f} GSD")
+    for part in ("seabed", "land"):
+        assert acc[part]["rmse_gsd"] < 0.8, (part, acc[part])
+        assert abs(acc[part]["me_gsd"]) < 0.3, (part, acc[part])
+        assert acc[part]["coverage"] > 0.5, (part, acc[part])
+
+
+def test_snell_loop_converges_on_refracted_photos(wet, survey, tmp_path):
+    _, truth, gsd = survey
+    rep = run_correction(wet, str(tmp_path / "run"),
+                         CorrectionSettings(0.0, N, "snell", iterations=3, tolerance=0.0, z_range=Z_RANGE),
+                         reference=truth)
+    rmse = [it["accuracy"]["seabed"]["rmse_gsd"] for it in rep["iterations"]]
+    me = [it["accuracy"]["seabed"]["me"] for it in rep["iterations"]]
+    print("snell loop, seabed RMSE (GSD) per iteration:", [f"{r:.2f}" for r in rmse])
+    assert rmse[0] > 3.0 and me[0] > 0.5                      # the uncorrected seabed is far too shallow
+    assert all(b < a for a, b in zip(rmse, rmse[1:])), rmse   # every iteration improves
+    assert rmse[-1] < 1.0 and abs(me[-1]) < 0.5 * gsd, (rmse, me)
+    assert not rep["diverged"] and rep["final_dsm"].endswith("iter_03/dsm.tif")
+    again = run_correction(wet, str(tmp_path / "run"),
+                           CorrectionSettings(0.0, N, "snell", iterations=3, tolerance=0.0, z_range=Z_RANGE),
+                           reference=truth)
+    assert [it["accuracy"]["seabed"]["rmse"] for it in again["iterations"]] == \
+        [it["accuracy"]["seabed"]["rmse"] for it in rep["iterations"]]   # resumed exactly
