@@ -62,7 +62,7 @@ def test_refraction_aware_recovers_the_poses(noisy):
     assert err["rotation_rms_deg"] <= 1.5 * floor["rotation_rms_deg"]
     assert err["rotation_rms_deg"] <= 0.057
     # The brief's 0.03 deg: met on this draw (0.025), but the dry floor itself is 0.033 deg here and
-    # ranges 0.013-0.033 deg over noise draws (2 cm at 60 m is 0.019 deg of tilt per axis).
+    # was 0.010-0.033 deg over the four noise draws measured (2 cm at 60 m is 0.019 deg of tilt per axis).
     assert err["rotation_rms_deg"] <= 0.03
     assert err["centre_rms_m"] <= 0.03
     s = noisy["ref"].summary
