@@ -18,7 +18,7 @@ def add_calibrate(sub: argparse._SubParsersAction) -> None:
             squares through the origin. Each is assessed by --trials random training /
             validation splits: validation RMSE and mean error (ME, + = too shallow) with
             their spread, the fitted c with its spread, method 3's RMSE against the number
-            of training points, and a per-depth-band table (001 Table 3). Points on land
+            of training points, and a per-depth-band table (Partama et al. (2023), Table 3). Points on land
             give the land accuracy and are not used in the fit. --apply writes the
             corrected elevations and the depths as GeoTIFFs."""),
         epilog=wrap("""

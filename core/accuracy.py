@@ -1,4 +1,4 @@
-"""Accuracy of a DSM against a reference surface (METHOD §7): RMSE and ME, metres and GSD."""
+"""Accuracy of a DSM against a reference surface: RMSE and ME (DSM − reference), metres and GSD."""
 from __future__ import annotations
 
 import numpy as np

@@ -4,7 +4,7 @@ At check points, apparent depth k_S = z_w − z_DSM (the uncorrected DSM under t
 point) and real depth k_N = z_w − z_true. Method 1: c = 1 (no correction); method 2:
 c = 1.34 (the refractive index of sea water); method 3: c fitted by least squares
 through the origin on training points, c = Σ k_S·k_N / Σ k_S². Each method is
-assessed by repeated random training/validation splits (001 used 1000).
+assessed by repeated random training/validation splits (Partama et al. (2023) used 1000).
 
 Errors are elevation errors, estimated − true: positive means too shallow, as for
 DSMs everywhere in Bathywarp.
@@ -105,7 +105,7 @@ def cross_validate(pairs: DepthPairs, trials: int = 1000, train_fraction: float 
 
 
 def rmse_by_training_size(pairs: DepthPairs, trials: int = 200, seed: int = 0) -> list[dict]:
-    """Method 3's mean validation RMSE against the number of training points (001 Fig. 8)."""
+    """Method 3's mean validation RMSE against the number of training points (Partama et al. (2023), Fig. 8)."""
     n = len(pairs.apparent)
     rng = np.random.default_rng(seed)
     curve = []
@@ -127,7 +127,7 @@ def rmse_by_training_size(pairs: DepthPairs, trials: int = 200, seed: int = 0) -
 
 def depth_bands(real_depth: NDArray[np.float64], error: NDArray[np.float64],
                 bands: tuple[float, ...] = DEPTH_BANDS) -> list[dict]:
-    """001 Table 3: per band of real depth, count, max |error|, RMSE, RMSE as % of the mean depth."""
+    """Partama et al. (2023), Table 3: per band of real depth, count, max |error|, RMSE, RMSE as % of the mean depth."""
     rows = []
     for lo, hi in zip(bands[:-1], bands[1:]):
         sel = (real_depth >= lo) & (real_depth < hi)

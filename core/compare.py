@@ -65,7 +65,7 @@ def compare_methods(block: Block, out: str, water_level: float, ior: float, chec
             s = at_checkpoints(dsm, cps.ids, cps.xyz, water_level)["seabed"]
             row.update(cp_n=s.get("n"), cp_rmse=s.get("rmse"), cp_me=s.get("me"))
         if ref is not None:
-            # METHOD §7: the submerged DSM over cells deeper than 0.5 m.
+            # The project's accuracy rule: the submerged DSM over cells deeper than 0.5 m.
             s = compare_surfaces(dsm, ref, water_level, min_depth=0.5, gsd=gsd)["seabed"]
             row.update(ref_rmse=s.get("rmse"), ref_me=s.get("me"), ref_rmse_gsd=s.get("rmse_gsd"))
         rows.append(row)

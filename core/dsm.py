@@ -1,4 +1,4 @@
-"""A DSM from photos with known poses: pairs → SGM → points → a robust raster (METHOD §5).
+"""A DSM from photos with known poses: pairs → semi-global matching (Hirschmüller 2008) → points → a robust raster.
 
 Every pair's points are reduced to one value per cell (their median), then the
 cells are fused across pairs by the median, outliers against the local median

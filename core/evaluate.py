@@ -2,7 +2,7 @@
 
 Errors are DSM − reference (positive: the DSM is too shallow/high). Statistics are
 given separately for land and seabed, per depth band, against depth (with the
-regression line of 001 Fig. 9), and against the IHO S-44 (6th ed.) total vertical
+regression line of Partama et al. (2023), Fig. 9), and against the IHO S-44 (6th ed.) total vertical
 uncertainty TVU = sqrt(a² + (b·d)²) of each survey order.
 """
 from __future__ import annotations

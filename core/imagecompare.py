@@ -1,6 +1,6 @@
 """Sub-pixel displacement between two images of the same scene, by patch phase correlation.
 
-Used to check the warp against renders without water (the fixed point of METHOD §4)
+Used to check the warp against renders without water (the warp's fixed point: with the true seabed a warped photo equals one taken without water)
 and the simulator's cameras against the core's projection.
 """
 from __future__ import annotations

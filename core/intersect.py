@@ -1,4 +1,4 @@
-"""Least-squares intersection of N rays, straight and refracted (000 Eqs. 8, 11).
+"""Least-squares intersection of N rays, straight and refracted (Skarlatos & Agrafiotis (2018), Eqs. 8 and 11).
 
 Eq. 11 writes A = A_i + t_i·v_i for every ray and solves for (A, t_1..t_N) by least
 squares. Eliminating the t_i gives the normal equations

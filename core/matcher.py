@@ -1,10 +1,10 @@
-"""The embedded dense matcher: stereo pairs with known poses → 3D points (METHOD §5).
+"""The embedded dense matcher: stereo pairs with known poses → 3D points.
 
 For a pair of photos: a common rectifying rotation (x along the baseline, z the
 mean viewing direction), rectification maps built through the cameras' own models
 (distortion included, no OpenCV camera conversion), OpenCV semi-global matching
 with its left-right check and uniqueness test, and triangulation of every matched
-pixel: straight rays in closed form, or refracted rays at the water (000 Eqs. 8-11)
+pixel: straight rays in closed form, or refracted rays at the water (Skarlatos & Agrafiotis (2018), Eqs. 8-11)
 for the direct, one-pass correction.
 
 Rectified pixel coordinates follow OpenCV (pixel centres at integers); the maps

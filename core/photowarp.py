@@ -1,4 +1,4 @@
-"""Warp whole photos: read, build the map, resample, write in the same format (METHOD §4).
+"""Warp whole photos: read, build the map, resample, write in the same format (Skarlatos & Agrafiotis (2018), §2.2).
 
 One photo at a time per worker, a bounded number in flight, so memory does not
 grow with the block. Originals are only read; outputs are written atomically with

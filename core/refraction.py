@@ -1,4 +1,4 @@
-"""Refraction at the air/water boundary (000 §2.1): refractive index, vector Snell, Shan.
+"""Refraction at the air/water boundary (Skarlatos & Agrafiotis (2018), §2.1): refractive index, vector Snell, Shan (1994).
 
 Conventions: unit direction vectors point along the travelling light *from the camera*
 (downwards for a ray entering the water); the surface normal points up, into the air.
@@ -15,7 +15,7 @@ IOR_RANGE = (1.0, 1.6)
 
 
 def refractive_index(salinity: float, temperature: float, wavelength_nm: float) -> float:
-    """Refractive index of water, Eq. 13 of 000 (Quan & Fry 1995).
+    """Refractive index of water, Quan & Fry (1995), Eq. 13 of Skarlatos & Agrafiotis (2018).
 
     ``salinity`` in PSU (0-40), ``temperature`` in °C (0-30), ``wavelength_nm`` in
     nanometres (400-700). S=35, T=20, 550 nm gives 1.3408; fresh water 1.3343.

@@ -7,7 +7,7 @@ the same block.
 Terrain: a beach sloping from land above the water to several metres deep,
 smoothstep-shaped across x (shore parallel to y), with Gaussian mounds and
 hollows and a gentle ripple, all in the block's local frame (water at ``water_level``).
-Flight: strips along y (the photos' short side along track, as in 000 Fig. 4),
+Flight: strips along y (the photos' short side along track, as in Skarlatos & Agrafiotis (2018), Fig. 4),
 alternating direction, nadir cameras with small random attitude noise.
 """
 from __future__ import annotations

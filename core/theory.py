@@ -1,4 +1,4 @@
-"""How much deeper is the seabed than it looks? The survey planner's map (000 §2.1.5, Figs 4-6).
+"""How much deeper is the seabed than it looks? The survey planner's map (Skarlatos & Agrafiotis (2018), §2.1.5 and Figs 4-6).
 
 A nadir stereo pair at height H above a flat water surface (z = 0), base along the
 short side of the frame, sees a point at apparent depth D (the straight-ray

@@ -1,4 +1,4 @@
-"""The photo warp of 000 §2.2 (Fig. 9), METHOD §4: where each pixel would be without water.
+"""The photo warp of Skarlatos & Agrafiotis (2018), §2.2 and Fig. 9: where each pixel would be without water.
 
 For one photo, on a grid every ``step`` pixels:
 
