@@ -30,7 +30,7 @@ from bathywarp.core.accuracy import compare_surfaces
 from bathywarp.core.cf import apply_factor
 from bathywarp.cli import main as cli
 from bathywarp.core.dsm import build_dsm
-from bathywarp.core.imagecompare import fixed_point_offsets
+from bathywarp.sim.imagecompare import fixed_point_offsets
 from bathywarp.core.loaders import load_cameras, load_dsm
 from bathywarp.core.photowarp import WarpSettings, warp_block
 from bathywarp.core.pipeline import CorrectionSettings, run_correction

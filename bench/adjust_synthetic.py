@@ -26,7 +26,8 @@ import time
 import numpy as np
 
 from bathywarp.core.adjust import AdjustSettings, adjust, pose_errors, simulate_observations
-from bathywarp.core.scene import FlightPlan, flight_block, footprint_extent, make_terrain
+from bathywarp.core.block import footprint_extent
+from bathywarp.sim.scene import FlightPlan, flight_block, make_terrain
 
 IOR = 1.34
 PIXEL_SIGMA = 0.3

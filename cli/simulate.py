@@ -65,7 +65,7 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
 def _run_simulate(args: argparse.Namespace) -> dict:
     import importlib.util
 
-    from ..core.scene import FlightPlan
+    from ..sim.scene import FlightPlan
 
     if importlib.util.find_spec("bpy") is None:   # the renderer needs Blender; the rest of the CLI does not
         raise BathywarpError("simulate renders with Blender: run 'blender --command bathywarp simulate ...' "

@@ -1,4 +1,4 @@
-"""``bathywarp compare``: one table for every correction on one block with a reference (issue 5 §4).
+"""``bathywarp compare``: one table for every correction on one block with a reference.
 
 Runs (or resumes, in OUT) the snell and paper loops and the direct refracted matching
 from one provisional DSM, derives the depth × 1.34, fitted-c and per-point

@@ -29,7 +29,7 @@ from ..blend import mesh_from_grid, pose_matrix
 from ..core.atomic import atomic_path
 from ..core.meshgrid import raster_mesh
 from ..core.camera import Camera
-from ..core.scene import Survey
+from .scene import Survey
 
 @dataclass(frozen=True)
 class RenderSettings:

@@ -26,7 +26,7 @@ from ..core.io_colmap import write_colmap
 from ..core.io_geotiff import write_geotiff
 from ..core.io_metashape import write_metashape_xml
 from ..core.progress import Progress, CancelCheck, check_cancel
-from ..core.scene import FlightPlan, check_points, make_survey
+from .scene import FlightPlan, check_points, make_survey
 from .cycles import RenderSettings, render_survey
 
 

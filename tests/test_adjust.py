@@ -15,7 +15,8 @@ from bathywarp.core.adjust import (AdjustSettings, Observations, _Problem, adjus
 from bathywarp.core.block import Block
 from bathywarp.core.camera import Camera
 from bathywarp.core.errors import InputError, SettingsError
-from bathywarp.core.scene import FlightPlan, flight_block, footprint_extent, make_terrain
+from bathywarp.core.block import footprint_extent
+from bathywarp.sim.scene import FlightPlan, flight_block, make_terrain
 
 IOR = 1.34
 STRAIGHT = AdjustSettings(refraction=False)

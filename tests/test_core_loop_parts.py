@@ -18,7 +18,7 @@ from bathywarp.core.photos import read_photo, undistorted
 from bathywarp.core.pipeline import CorrectionSettings
 from bathywarp.core.profile import densify, plot_profile, sample_profile, write_profile_csv
 from bathywarp.core.raster import Raster
-from bathywarp.core.scene import FlightPlan, make_survey
+from bathywarp.sim.scene import FlightPlan, make_survey
 from bathywarp.core.surface import WaterSurface
 from bathywarp.core.viz import colour_map, surface_colours
 

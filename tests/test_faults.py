@@ -26,7 +26,7 @@ from bathywarp.core.io_geotiff import write_geotiff
 from bathywarp.core.io_metashape import write_metashape_xml
 from bathywarp.core.pipeline import CorrectionSettings, best_iteration, divergence, run_correction
 from bathywarp.core.runlock import FolderLock
-from bathywarp.core.scene import FlightPlan, make_survey
+from bathywarp.sim.scene import FlightPlan, make_survey
 
 W, H = 160, 120
 

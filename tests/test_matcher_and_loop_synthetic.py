@@ -15,7 +15,7 @@ from bathywarp.core.camera import ground_points
 from bathywarp.core.dsm import build_dsm
 from bathywarp.core.matcher import MatchSettings, select_pairs
 from bathywarp.core.pipeline import CorrectionSettings, run_correction
-from bathywarp.core.scene import FlightPlan, make_survey
+from bathywarp.sim.scene import FlightPlan, make_survey
 from bathywarp.core.surface import WaterSurface
 from bathywarp.sim.analytic import render_block
 

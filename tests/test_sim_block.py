@@ -9,7 +9,7 @@ import numpy as np
 
 from bathywarp.core.camera import in_image, project
 from bathywarp.core.checkpoints import read_checkpoints
-from bathywarp.core.imagecompare import patch_offsets
+from bathywarp.sim.imagecompare import patch_offsets
 from bathywarp.core.io_geotiff import read_geotiff
 from bathywarp.core.loaders import load_cameras
 

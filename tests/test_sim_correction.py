@@ -14,7 +14,7 @@ from bathywarp.core.accuracy import compare_surfaces
 from bathywarp.core.camera import in_image, project
 from bathywarp.core.dsm import build_dsm
 from bathywarp.core.errors import Cancelled
-from bathywarp.core.imagecompare import fixed_point_offsets, patch_offsets
+from bathywarp.sim.imagecompare import fixed_point_offsets, patch_offsets
 from bathywarp.core.io_geotiff import read_geotiff
 from bathywarp.core.jpeg_meta import metadata_segments
 from bathywarp.core.loaders import load_cameras

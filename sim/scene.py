@@ -17,11 +17,11 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .block import Block, BlockImage, footprint_extent
-from .camera import Camera, Pose, in_image, project
-from .errors import SettingsError
-from .raster import Raster
-from .refraction import check_ior
+from ..core.block import Block, BlockImage, footprint_extent
+from ..core.camera import Camera, Pose, in_image, project
+from ..core.errors import SettingsError
+from ..core.raster import Raster
+from ..core.refraction import check_ior
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .camera import backproject
+from ..core.camera import backproject
 
 
 def patch_offsets(reference: NDArray, moving: NDArray, points: ArrayLike, points_moving: ArrayLike | None = None,
