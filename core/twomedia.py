@@ -1,4 +1,4 @@
-"""Exact two-media projection through a horizontal water plane (000 §2.1, METHOD §9).
+"""Exact two-media projection through a horizontal water plane (Skarlatos & Agrafiotis 2018, §2.1, Eqs. 1-11).
 
 A seabed point P (below the plane z = z_w, index n under it, air above) is seen by a
 camera at C along the straight line C → S, where S is the point of the surface at
