@@ -546,8 +546,7 @@ class BATHYWARP_OT_apply_cf(bpy.types.Operator):
     def execute(self, context):
         import json
 
-        from ..core.cf import apply_factor
-        from ..core.io_geotiff import write_geotiff
+        from ..core.cf import write_corrected
 
         s = context.scene.bathywarp
         if not s.cf_result:
@@ -556,13 +555,8 @@ class BATHYWARP_OT_apply_cf(bpy.types.Operator):
         res = json.loads(s.cf_result)
         o = convert.block_origin(s)
         dsm = convert.load_raster(res["dsm"], o)
-        elev, depth = apply_factor(dsm, convert.water_level_of(context.scene), res["c"])
         out = convert.abspath(self.filepath) or os.path.join(convert.abspath(s.export_dir), "dsm_cf.tif")
-        try:
-            write_geotiff(elev.shifted(o[0], o[1], o[2]), out)
-            write_geotiff(depth, os.path.splitext(out)[0] + "_depth.tif")
-        except OSError as exc:
-            return _fail(self, exc)
+        elev, _ = write_corrected(dsm, convert.water_level_of(context.scene), res["c"], out, o)
         obj = convert.raster_to_mesh(elev, f"Seabed c={res['c']:.3f}", context.scene.collection, s.max_vertices, out)
         convert.colour_object(obj, "height", convert.water_level_of(context.scene))
         self.report({"INFO"}, f"corrected DSM {out}")

@@ -44,10 +44,9 @@ def _run_calibrate(args: argparse.Namespace) -> dict:
 
     import numpy as np
 
-    from ..core.cf import apply_factor, cross_validate, depth_bands, fit_factor, pair_depths, rmse_by_training_size
+    from ..core.cf import cross_validate, depth_bands, fit_factor, pair_depths, rmse_by_training_size, write_corrected
     from ..core.checkpoints import read_checkpoints
     from ..core.evaluate import error_stats
-    from ..core.io_geotiff import write_geotiff
     from ..core.loaders import load_dsm
 
     origin = np.array(args.origin) if args.origin else None
@@ -66,12 +65,7 @@ def _run_calibrate(args: argparse.Namespace) -> dict:
     res = {"c": c, "seabed_points": len(pairs.ids), "land_points": len(pairs.land_ids), "outside": pairs.outside,
            "cross_validation": cv, "training_curve": curve, "bands": bands, "land": error_stats(pairs.land_error)}
     if args.apply:
-        elev, depth = apply_factor(dsm, zw, c)
-        o = origin if origin is not None else np.zeros(3)
-        write_geotiff(elev.shifted(o[0], o[1], o[2]), args.apply)
-        depth_path = os.path.splitext(args.apply)[0] + "_depth.tif"
-        write_geotiff(depth, depth_path)
-        res["applied"] = {"elevation": args.apply, "depth": depth_path}
+        res["applied"] = write_corrected(dsm, zw, c, args.apply, origin)[1]
     if not args.json:
         print(f"{len(pairs.ids)} check points in the water, {len(pairs.land_ids)} on land, "
               f"{len(pairs.outside)} off the DSM{': ' + ', '.join(pairs.outside[:8]) if pairs.outside else ''}")

@@ -103,6 +103,14 @@ class Block:
         """The same block (cameras, origin, CRS, source, notes) with other images."""
         return Block(self.cameras, images, self.origin.copy(), self.crs, self.source, list(self.notes))
 
+    def require_photos(self) -> None:
+        """Raise naming the missing ones unless every image has its photo file attached."""
+        missing = [im.name for im in self.images if not im.path]
+        if missing:
+            shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+            raise InputError(self.source, f"{len(missing)} of {len(self.images)} photos are not attached "
+                             f"(no photos folder given, or not found there): {shown}")
+
     def mean_gsd(self, ground_z: float = 0.0) -> float:
         """Mean ground sample distance (m/px) at height ``ground_z`` for near-nadir photos."""
         g = [self.camera_of(im).gsd(abs(im.pose.centre[2] - ground_z)) for im in self.images]

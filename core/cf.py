@@ -11,6 +11,7 @@ DSMs everywhere in Bathywarp.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -147,3 +148,18 @@ def apply_factor(dsm: Raster, water_level: float, c: float) -> tuple[Raster, Ras
     depth = np.where(wet, c * (water_level - dsm.data), np.nan)
     elev = np.where(wet, water_level - depth, dsm.data)
     return dsm.with_data(elev), dsm.with_data(depth)
+
+
+def write_corrected(dsm: Raster, water_level: float, c: float, path: str,
+                    origin: NDArray[np.float64] | None = None) -> tuple[Raster, dict[str, str]]:
+    """Apply ``c`` to a local-frame DSM and write the elevations to ``path`` (the block's coordinates,
+    ``origin`` added back) and the depths beside it (``NAME_depth.tif``); returns the elevations
+    (local frame) and the two paths."""
+    from .io_geotiff import write_geotiff
+
+    elev, depth = apply_factor(dsm, water_level, c)
+    o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
+    depth_path = os.path.splitext(path)[0] + "_depth.tif"
+    write_geotiff(elev.shifted(o[0], o[1], o[2]), path)
+    write_geotiff(depth, depth_path)
+    return elev, {"elevation": path, "depth": depth_path}

@@ -43,9 +43,7 @@ def validate(block: Block, settings: CorrectionSettings, dsms: dict[str, str | N
 
 def check_block(block: Block, water_level: float | None, max_pixels: int = DEFAULT_MAX_PIXELS) -> None:
     """Photos present, every camera within ``max_pixels``, every camera above the water (when there is one)."""
-    missing = [im.name for im in block.images if not im.path]
-    if missing:
-        raise InputError(block.source, f"{len(missing)} photo(s) not found, e.g. {missing[0]}")
+    block.require_photos()
     for cid, cam in block.cameras.items():
         check_pixels(block.source, cam.width, cam.height, max_pixels, what=f"camera {cid}")
     if water_level is not None:

@@ -176,9 +176,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
               progress: Progress | None = None, cancelled: CancelCheck | None = None) -> DsmResult:
     """Dense DSM of the block's photos (``block`` must have photo paths). See the module docstring."""
     t0 = time.perf_counter()
-    missing = [im.name for im in block.images if not im.path]
-    if missing:
-        raise InputError(block.source, f"photos not attached for {len(missing)} image(s), e.g. {missing[0]}")
+    block.require_photos()
     (z_lo, z_hi), search = _search_heights(block, z_range, surface, ior)
     z_mid = 0.5 * (z_lo + z_hi)
     longest = max(max(block.camera_of(im).width, block.camera_of(im).height) for im in block.images)

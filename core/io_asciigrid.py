@@ -8,7 +8,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from .atomic import atomic_path
-from .errors import InputError
+from .errors import InputError, SettingsError
 from .limits import DEFAULT_MAX_CELLS, check_cells
 from .raster import Raster
 
@@ -84,7 +84,7 @@ def write_ascii_grid(raster: Raster, path: str | os.PathLike[str], nodata: float
     """Write a square-cell raster as an ESRI ASCII grid, atomically."""
     path = os.fspath(path)
     if abs(raster.dx - raster.dy) > 1e-9 * raster.dx:
-        raise ValueError("ESRI ASCII grids need square cells")
+        raise SettingsError(f"ESRI ASCII grids need square cells, this raster has {raster.dx} x {raster.dy}")
     rows, cols = raster.shape
     with atomic_path(path, ".asc") as tmp, open(tmp, "w", encoding="ascii") as fh:
         fh.write(f"ncols {cols}\nnrows {rows}\nxllcorner {raster.x0!r}\n"

@@ -16,7 +16,7 @@ import numpy as np
 import tifffile
 
 from .atomic import atomic_path
-from .errors import InputError
+from .errors import InputError, SettingsError
 from .limits import DEFAULT_MAX_CELLS, check_cells
 from .raster import Raster
 
@@ -144,7 +144,7 @@ def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "fl
     """Write ``raster`` as a pixel-is-area GeoTIFF, atomically."""
     path = os.fspath(path)
     if dtype not in _DTYPES:
-        raise ValueError(f"dtype must be one of {sorted(_DTYPES)}")
+        raise SettingsError(f"GeoTIFF sample type must be one of {sorted(_DTYPES)}, got {dtype!r}")
     np_type = _DTYPES[dtype]
     if nodata is None:
         nodata = raster.nodata if raster.nodata is not None else (-32768.0 if dtype == "int16" else -9999.0)

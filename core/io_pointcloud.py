@@ -206,7 +206,7 @@ def rasterise_median(points: ArrayLike, cell: float, bounds: tuple[float, float,
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     p = p[np.all(np.isfinite(p), axis=1)]
     if p.shape[0] == 0:
-        raise ValueError("no finite points to rasterise")
+        raise InputError(source, "no finite points to rasterise")
     xmin, ymax, cols, rows = grid_bounds(p, cell) if bounds is None else bounds
     check_cells(source, cols, rows, max_cells, f"the grid at cell size {cell:g} m",
                 advice="pass a larger cell size (--cell)")

@@ -154,10 +154,9 @@ def raster_digest(dsm: RaycastGrid) -> str:
 
 def output_paths(block: Block, out_dir: str, stats_dir: str) -> list[tuple[str, str]]:
     """(photo, statistics) paths of every image: sub-folders mirrored, clashes and inputs refused."""
+    block.require_photos()
     paths, seen = [], {}
     for im in block.images:
-        if im.path is None:
-            raise InputError(block.source, f"no photo file for image {im.name!r}")
         rel = im.output_name
         key = os.path.normcase(rel)
         if key in seen:

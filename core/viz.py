@@ -8,6 +8,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .errors import SettingsError
+
 _VIRIDIS = np.array([[0.267, 0.005, 0.329], [0.283, 0.141, 0.458], [0.254, 0.265, 0.530], [0.207, 0.372, 0.553],
                      [0.164, 0.471, 0.558], [0.128, 0.567, 0.551], [0.135, 0.659, 0.518], [0.267, 0.749, 0.441],
                      [0.478, 0.821, 0.318], [0.741, 0.873, 0.150], [0.993, 0.906, 0.144]])
@@ -59,4 +61,4 @@ def surface_colours(z: NDArray[np.float64], mode: str, water_level: float, other
         diff = z - other
         lo, hi = symmetric_range(diff)
         return colour_map(diff, lo, hi, diverging=True)
-    raise ValueError(f"colour mode must be one of {MODES}")
+    raise SettingsError(f"colour mode must be one of {MODES}, got {mode!r}")
