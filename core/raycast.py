@@ -163,6 +163,13 @@ class RaycastGrid:
         return lo, hi, hi_box < z_far, outside
 
     def _intersect_chunk(self, o: NDArray, d: NDArray) -> tuple[NDArray, NDArray]:
+        """One chunk of rays through the max-pyramid: descend, step, refine (see the module docstring).
+
+        Longer than 80 lines on purpose: it is the innermost vectorised loop of the warp,
+        and its working arrays (active rays, their levels and steps) are shared by every
+        stage; split into functions they would be passed back and forth, or copied, for
+        each of the tens of millions of rays of a block (bench/raycast.py measures it).
+        """
         r = self.raster
         d = d / np.linalg.norm(d, axis=1, keepdims=True)
         n = o.shape[0]

@@ -29,6 +29,7 @@ from ..blend import mesh_from_grid, pose_matrix
 from ..core.atomic import atomic_path
 from ..core.meshgrid import raster_mesh
 from ..core.camera import Camera
+from ..core.errors import SettingsError
 from .scene import Survey
 
 @dataclass(frozen=True)
@@ -174,118 +175,125 @@ def render_survey(survey: Survey, folder: str, water: bool, settings: RenderSett
                   cancelled: Callable[[], bool] | None = None) -> list[str]:
     """Render every photo of the survey into ``folder`` (skipping finished ones); returns the paths."""
     os.makedirs(folder, exist_ok=True)
-    plan = survey.plan
     camera = survey.block.cameras[1]
     margin = _margin(camera)
     ext = ".jpg" if settings.jpeg_quality else ".png"
-    todo = []
-    paths = []
-    for im in survey.block.images:
-        path = os.path.join(folder, os.path.splitext(im.name)[0] + ext)
-        paths.append(path)
-        if not os.path.isfile(path):
-            todo.append((im, path))
+    paths = [os.path.join(folder, os.path.splitext(im.name)[0] + ext) for im in survey.block.images]
+    todo = [(im, path) for im, path in zip(survey.block.images, paths) if not os.path.isfile(path)]
     if not todo:
         return paths
     scene = bpy.data.scenes.new("bathywarp_sim")
     created: list = []
     try:
-        scene.render.engine = "CYCLES"
-        scene.cycles.device = "CPU"
-        scene.cycles.samples = settings.samples
-        scene.cycles.use_adaptive_sampling = False
-        scene.cycles.use_denoising = False
-        scene.cycles.max_bounces = 4
-        scene.cycles.diffuse_bounces = 0
-        scene.cycles.glossy_bounces = 0
-        scene.cycles.transmission_bounces = 4
-        scene.cycles.transparent_max_bounces = 2
-        scene.cycles.caustics_reflective = False
-        scene.cycles.caustics_refractive = True
-        scene.cycles.pixel_filter_type = "GAUSSIAN"
-        scene.cycles.filter_width = 1.0
-        scene.cycles.seed = plan.seed
-        scene.render.threads_mode = "FIXED" if settings.threads else "AUTO"
-        if settings.threads:
-            scene.render.threads = settings.threads
-        scene.render.use_persistent_data = True
-        scene.render.resolution_x = camera.width + 2 * margin
-        scene.render.resolution_y = camera.height + 2 * margin
-        scene.render.resolution_percentage = 100
-        scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
-        scene.render.film_transparent = False
-        scene.view_settings.view_transform = "Standard"
-        scene.view_settings.look = "None"
-        scene.view_settings.exposure = 0.0
-        scene.view_settings.gamma = 1.0
-        scene.render.image_settings.file_format = "PNG"
-        scene.render.image_settings.color_mode = "RGB"
-        scene.render.image_settings.color_depth = "8"
-        world = bpy.data.worlds.new("bathywarp_sim_world")
-        created.append(world)
-        if bpy.app.version < (5, 0, 0):
-            world.use_nodes = True
-        world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-        scene.world = world
-
-        mesh = _terrain_mesh(survey, settings.mesh_cells)
-        mat = _seabed_material(plan.gsd, plan.seed)
-        mesh.materials.append(mat)
-        terrain = bpy.data.objects.new("bathywarp_sim_terrain", mesh)
-        scene.collection.objects.link(terrain)
-        created += [terrain, mesh, mat]
-        if water:
-            wmesh = _water_mesh(survey)
-            wmat = _water_material(survey.ior)
-            wmesh.materials.append(wmat)
-            wobj = bpy.data.objects.new("bathywarp_sim_water", wmesh)
-            scene.collection.objects.link(wobj)
-            created += [wobj, wmesh, wmat]
-
-        cam_data = bpy.data.cameras.new("bathywarp_sim_camera")
-        cam_data.type = "PERSP"
-        cam_data.sensor_fit = "HORIZONTAL"
-        width_px = camera.width + 2 * margin
-        fx, fy = camera.focal
-        cam_data.sensor_width = 36.0
-        cam_data.lens = fx / width_px * 36.0
-        if not np.allclose(camera.principal_point, (camera.width / 2.0, camera.height / 2.0)) or fx != fy:
-            raise ValueError("the simulator's camera has square pixels and a centred principal point")
-        cam_data.clip_start = 0.1
-        cam_data.clip_end = 10.0 * (plan.height + survey.terrain.max_depth + survey.terrain.land_height)
-        cam_obj = bpy.data.objects.new("bathywarp_sim_camera", cam_data)
-        scene.collection.objects.link(cam_obj)
-        scene.camera = cam_obj
+        _render_settings(scene, settings, camera.width + 2 * margin, camera.height + 2 * margin, survey.plan.seed)
+        created += _world(scene) + _objects(scene, survey, water, settings)
+        cam_obj, cam_data = _camera(scene, survey, camera, margin)
         created += [cam_obj, cam_data]
-
         for k, (im, path) in enumerate(todo):
             if cancelled is not None and cancelled():
                 break
             cam_obj.matrix_world = pose_matrix(im.pose)
-            fd, tmp = tempfile.mkstemp(prefix=".render-", suffix=".png", dir=folder)
-            os.close(fd)
-            try:
-                scene.render.filepath = tmp
-                with _quiet_stdout():
-                    bpy.ops.render.render(write_still=True, scene=scene.name)
-                rendered = cv2.imread(tmp, cv2.IMREAD_COLOR)
-            finally:
-                os.remove(tmp)
-            if rendered is None:
-                raise OSError(f"{path}: Cycles produced no image")
-            photo = _distort(rendered, camera, margin) if margin else rendered
-            params = [cv2.IMWRITE_JPEG_QUALITY, settings.jpeg_quality] if settings.jpeg_quality else []
-            with atomic_path(path, suffix=ext) as tmp:
-                if not cv2.imwrite(tmp, photo, params):
-                    raise OSError(f"{path}: could not write the rendered photo")
+            _render_one(scene, path, camera, margin, ext, settings.jpeg_quality)
             if progress is not None:
                 progress(k + 1, len(todo), os.path.basename(path))
     finally:
         bpy.data.scenes.remove(scene)
-        objects = [b for b in created if isinstance(b, bpy.types.Object)]
-        for block in objects + [b for b in created if not isinstance(b, bpy.types.Object)]:
-            collection = {bpy.types.Object: bpy.data.objects, bpy.types.Mesh: bpy.data.meshes,
-                          bpy.types.Material: bpy.data.materials, bpy.types.Camera: bpy.data.cameras,
-                          bpy.types.World: bpy.data.worlds}[type(block)]
-            collection.remove(block)
+        _remove(created)
     return paths
+
+
+def _render_settings(scene: bpy.types.Scene, settings: RenderSettings, width: int, height: int, seed: int) -> None:
+    """Cycles on the CPU, no denoising or adaptive sampling, refractive caustics, a linear 8-bit PNG."""
+    c = scene.cycles
+    scene.render.engine = "CYCLES"
+    c.device, c.samples, c.use_adaptive_sampling, c.use_denoising = "CPU", settings.samples, False, False
+    c.max_bounces, c.diffuse_bounces, c.glossy_bounces, c.transmission_bounces = 4, 0, 0, 4
+    c.transparent_max_bounces, c.caustics_reflective, c.caustics_refractive = 2, False, True
+    c.pixel_filter_type, c.filter_width, c.seed = "GAUSSIAN", 1.0, seed
+    r = scene.render
+    r.threads_mode = "FIXED" if settings.threads else "AUTO"
+    if settings.threads:
+        r.threads = settings.threads
+    r.use_persistent_data = True
+    r.resolution_x, r.resolution_y, r.resolution_percentage = width, height, 100
+    r.pixel_aspect_x = r.pixel_aspect_y = 1.0
+    r.film_transparent = False
+    v = scene.view_settings
+    v.view_transform, v.look, v.exposure, v.gamma = "Standard", "None", 0.0, 1.0
+    r.image_settings.file_format, r.image_settings.color_mode, r.image_settings.color_depth = "PNG", "RGB", "8"
+
+
+def _world(scene: bpy.types.Scene) -> list:
+    """A black world: the only light is the emission of the textured ground."""
+    world = bpy.data.worlds.new("bathywarp_sim_world")
+    if bpy.app.version < (5, 0, 0):
+        world.use_nodes = True
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    scene.world = world
+    return [world]
+
+
+def _objects(scene: bpy.types.Scene, survey: Survey, water: bool, settings: RenderSettings) -> list:
+    """The textured terrain and, with ``water``, the refracting water plane; returns what was created."""
+    mesh = _terrain_mesh(survey, settings.mesh_cells)
+    mat = _seabed_material(survey.plan.gsd, survey.plan.seed)
+    mesh.materials.append(mat)
+    terrain = bpy.data.objects.new("bathywarp_sim_terrain", mesh)
+    scene.collection.objects.link(terrain)
+    created = [terrain, mesh, mat]
+    if water:
+        wmesh = _water_mesh(survey)
+        wmat = _water_material(survey.ior)
+        wmesh.materials.append(wmat)
+        wobj = bpy.data.objects.new("bathywarp_sim_water", wmesh)
+        scene.collection.objects.link(wobj)
+        created += [wobj, wmesh, wmat]
+    return created
+
+
+def _camera(scene: bpy.types.Scene, survey: Survey, camera: Camera, margin: int) -> tuple:
+    """Blender's pinhole for the survey camera, widened by ``margin`` pixels for the distortion."""
+    cam_data = bpy.data.cameras.new("bathywarp_sim_camera")
+    cam_data.type = "PERSP"
+    cam_data.sensor_fit = "HORIZONTAL"
+    fx, fy = camera.focal
+    cam_data.sensor_width = 36.0
+    cam_data.lens = fx / (camera.width + 2 * margin) * 36.0
+    if not np.allclose(camera.principal_point, (camera.width / 2.0, camera.height / 2.0)) or fx != fy:
+        raise SettingsError("the simulator's camera has square pixels and a centred principal point")
+    cam_data.clip_start = 0.1
+    cam_data.clip_end = 10.0 * (survey.plan.height + survey.terrain.max_depth + survey.terrain.land_height)
+    cam_obj = bpy.data.objects.new("bathywarp_sim_camera", cam_data)
+    scene.collection.objects.link(cam_obj)
+    scene.camera = cam_obj
+    return cam_obj, cam_data
+
+
+def _render_one(scene: bpy.types.Scene, path: str, camera: Camera, margin: int, ext: str, jpeg_quality: int) -> None:
+    """Render the scene's camera, distort to the camera model, write ``path`` atomically."""
+    fd, tmp = tempfile.mkstemp(prefix=".render-", suffix=".png", dir=os.path.dirname(path))
+    os.close(fd)
+    try:
+        scene.render.filepath = tmp
+        with _quiet_stdout():
+            bpy.ops.render.render(write_still=True, scene=scene.name)
+        rendered = cv2.imread(tmp, cv2.IMREAD_COLOR)
+    finally:
+        os.remove(tmp)
+    if rendered is None:
+        raise OSError(f"{path}: Cycles produced no image")
+    photo = _distort(rendered, camera, margin) if margin else rendered
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if jpeg_quality else []
+    with atomic_path(path, suffix=ext) as out:
+        if not cv2.imwrite(out, photo, params):
+            raise OSError(f"{path}: could not write the rendered photo")
+
+
+def _remove(created: list) -> None:
+    """Remove the data-blocks a render created, objects first."""
+    objects = [b for b in created if isinstance(b, bpy.types.Object)]
+    for block in objects + [b for b in created if not isinstance(b, bpy.types.Object)]:
+        collection = {bpy.types.Object: bpy.data.objects, bpy.types.Mesh: bpy.data.meshes,
+                      bpy.types.Material: bpy.data.materials, bpy.types.Camera: bpy.data.cameras,
+                      bpy.types.World: bpy.data.worlds}[type(block)]
+        collection.remove(block)
