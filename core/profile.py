@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .atomic import atomic_path
+from .drawing import nice_ticks, write_png
 from .errors import SettingsError
 from .raster import Raster
 
@@ -75,21 +76,10 @@ def line_colour(index: int, water: bool = False) -> tuple[float, float, float]:
     return r / 255.0, g / 255.0, b / 255.0
 
 
-def _ticks(lo: float, hi: float, n: int = 6) -> NDArray[np.float64]:
-    span = max(hi - lo, 1e-9)
-    raw = span / n
-    mag = 10 ** np.floor(np.log10(raw))
-    step = min((m * mag for m in (1, 2, 2.5, 5, 10) if m * mag >= raw), default=10 * mag)
-    return np.arange(np.ceil(lo / step) * step, hi + 1e-9 * span, step)
-
-
 def plot_profile(profile: Profile, path: str, title: str = "Cross section", size: tuple[int, int] = (1400, 700),
                  exaggeration: float = 1.0) -> None:
     """Write the profile as a PNG line plot (see :func:`render_profile`)."""
-    img = render_profile(profile, title, size, exaggeration)
-    with atomic_path(path, ".png") as tmp:
-        if not cv2.imwrite(tmp, img):
-            raise OSError(f"{path}: could not write the plot")
+    write_png(path, render_profile(profile, title, size, exaggeration))
 
 
 def render_profile(profile: Profile, title: str = "Cross section", size: tuple[int, int] = (1400, 700),
@@ -114,11 +104,11 @@ def render_profile(profile: Profile, title: str = "Cross section", size: tuple[i
         return np.column_stack([u, v])
 
     font, grey = cv2.FONT_HERSHEY_SIMPLEX, (90, 90, 90)
-    for t in _ticks(z_lo, z_hi):
+    for t in nice_ticks(z_lo, z_hi):
         v = int(round(px(np.array([x_lo]), np.array([t]))[0, 1]))
         cv2.line(img, (left, v), (w - right, v), (230, 230, 230), 1)
         cv2.putText(img, f"{t:g}", (10, v + 5), font, 0.5, grey, 1, cv2.LINE_AA)
-    for t in _ticks(x_lo, x_hi, 8):
+    for t in nice_ticks(x_lo, x_hi, 8):
         u = int(round(px(np.array([t]), np.array([z_lo]))[0, 0]))
         cv2.line(img, (u, top), (u, h - bottom), (230, 230, 230), 1)
         cv2.putText(img, f"{t:g}", (u - 12, h - bottom + 22), font, 0.5, grey, 1, cv2.LINE_AA)

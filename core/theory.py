@@ -12,12 +12,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from .drawing import BLACK, GREY, nice_ticks, text, write_png
 from .errors import SettingsError
 from .intersect import intersect_lines
 from .surface import WaterSurface
+from .viz import colour_map
 
 
 @dataclass(frozen=True)
@@ -79,21 +82,52 @@ def theory_map(focal_mm: float, pixel_um: float, width_px: int, height_px: int, 
 
 
 def plot_theory(tm: TheoryMap, path: str, title: str | None = None) -> None:
-    """PNG of the map with a colour bar and labelled axes (written atomically)."""
-    from .plots import atomic_savefig, pyplot
+    """PNG of the map: filled colour bands with contour lines, a colour bar and labelled axes."""
+    write_png(path, render_theory(tm, title))
 
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(8, 5), dpi=120)
-    levels = np.linspace(np.nanmin(tm.difference), np.nanmax(tm.difference), 15)
-    cs = ax.contourf(tm.x, tm.y, tm.difference, levels=levels, cmap="viridis")
-    ax.contour(tm.x, tm.y, tm.difference, levels=levels[::2], colors="k", linewidths=0.4)
-    cb = fig.colorbar(cs, ax=ax)
-    cb.set_label("true − apparent depth (m)")
-    ax.set_xlabel("along the long side of the frame (m)")
-    ax.set_ylabel("along the base (m)")
-    ax.set_aspect("equal")
+
+def render_theory(tm: TheoryMap, title: str | None = None, width: int = 1000) -> NDArray[np.uint8]:
+    """The map as a BGR image (see :func:`plot_theory`): 15 colour bands (viridis), every other edge drawn."""
+    x0, x1, y0, y1 = float(tm.x[0]), float(tm.x[-1]), float(tm.y[0]), float(tm.y[-1])
+    left, right, top, bottom, bar = 90, 150, 60, 70, 28
+    pw = width - left - right
+    ph = max(80, int(round(pw * (y1 - y0) / max(x1 - x0, 1e-9))))
+    img = np.full((top + ph + bottom, width, 3), 255, np.uint8)
+    lo, hi = float(np.nanmin(tm.difference)), float(np.nanmax(tm.difference))
+    levels = np.linspace(lo, hi, 15)
+    # Upsample the map to the plot area (y up: the last row of the map is the top of the plot).
+    field = cv2.resize(tm.difference[::-1].astype(np.float32), (pw, ph), interpolation=cv2.INTER_LINEAR)
+    band = np.clip(np.digitize(field, levels[1:-1]), 0, len(levels) - 2)
+    centres = 0.5 * (levels[:-1] + levels[1:])
+    rgb = colour_map(centres, lo, hi)[:, :3]
+    lut = (rgb[:, ::-1] * 255).round().astype(np.uint8)
+    img[top:top + ph, left:left + pw] = lut[band]
+    edges = np.zeros((ph, pw), bool)
+    edges[:, 1:] |= (band[:, 1:] != band[:, :-1]) & (band[:, 1:] % 2 == 0)
+    edges[1:, :] |= (band[1:, :] != band[:-1, :]) & (band[1:, :] % 2 == 0)
+    img[top:top + ph, left:left + pw][edges] = 0
+    cv2.rectangle(img, (left, top), (left + pw, top + ph), BLACK, 1)
+    for t in nice_ticks(x0, x1, 8):
+        u = left + int(round((t - x0) / (x1 - x0) * pw))
+        cv2.line(img, (u, top + ph), (u, top + ph + 5), BLACK, 1)
+        text(img, f"{t:g}", (u - 12, top + ph + 22), 0.45, GREY)
+    for t in nice_ticks(y0, y1, 5):
+        v = top + ph - int(round((t - y0) / (y1 - y0) * ph))
+        cv2.line(img, (left - 5, v), (left, v), BLACK, 1)
+        text(img, f"{t:g}", (left - 55, v + 5), 0.45, GREY)
+    text(img, "along the long side of the frame (m)", (left + pw // 2 - 150, top + ph + 50), 0.55)
+    text(img, "along the base (m)", (8, top - 12), 0.5)
+    # The colour bar, with the levels labelled.
+    bx = left + pw + 30
+    ramp = np.linspace(hi, lo, ph)
+    img[top:top + ph, bx:bx + bar] = (colour_map(ramp, lo, hi)[:, None, 2::-1] * 255).round().astype(np.uint8)
+    cv2.rectangle(img, (bx, top), (bx + bar, top + ph), BLACK, 1)
+    for t in nice_ticks(lo, hi, 6):
+        v = top + int(round((hi - t) / max(hi - lo, 1e-12) * ph))
+        text(img, f"{t:.2f}", (bx + bar + 6, v + 5), 0.45, GREY)
+    text(img, "true - apparent", (bx - 10, top - 28), 0.45)
+    text(img, "depth (m)", (bx, top - 12), 0.45)
     s = tm.summary()
-    ax.set_title(title or f"Stereo-pair overlap, base {tm.base:.1f} m: centre {s['center']:.2f} m, "
-                 f"range {s['min']:.2f} to {s['max']:.2f} m", fontsize=9)
-    atomic_savefig(fig, path)
-    plt.close(fig)
+    text(img, title or f"Stereo-pair overlap, base {tm.base:.1f} m: centre {s['center']:.2f} m, "
+                       f"range {s['min']:.2f} to {s['max']:.2f} m", (left, 28), 0.6, BLACK, 1)
+    return img
