@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import asdict
 import os
 import sys
 
@@ -136,7 +137,7 @@ def _run_dsm(args: argparse.Namespace) -> dict:
                     ior=n, threads=args.threads, progress=None if args.json else ProgressBar("match"))
     o = block.origin
     write_geotiff(res.raster.shifted(o[0], o[1], o[2]), args.out)
-    st = res.stats()
+    st = asdict(res.stats())
     if not args.json:
         print(f"{st['pairs']} pairs, {st['points']} points, {st['valid_cells']}/{st['cells']} cells of "
               f"{res.raster.cell:.3f} m; written to {args.out}")

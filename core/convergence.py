@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from .raster import Raster
+from .stats import SurfaceChange
 
 
 def divergence(iterations: list[dict]) -> str | None:
@@ -35,13 +36,12 @@ def best_iteration(iterations: list[dict]) -> int:
     return min(ch)[1] if ch else iterations[-1]["iteration"]
 
 
-def surface_change(new: Raster, old: Raster, water_level: float) -> dict:
+def surface_change(new: Raster, old: Raster, water_level: float) -> SurfaceChange:
     """Change of the submerged DSM between two iterations (new − old, at ``new``'s cells)."""
     prev = old.sample_at(new)
     both = np.isfinite(prev) & np.isfinite(new.data)
     sub = both & ((new.data < water_level) | (prev < water_level))
     d = (new.data - prev)[sub]
     if not d.size:
-        return {"cells": 0, "mean": None, "mean_abs": None, "rms": None}
-    return {"cells": int(d.size), "mean": float(np.mean(d)), "mean_abs": float(np.mean(np.abs(d))),
-            "rms": float(np.sqrt(np.mean(d**2)))}
+        return SurfaceChange(0, None, None, None)
+    return SurfaceChange(int(d.size), float(np.mean(d)), float(np.mean(np.abs(d))), float(np.sqrt(np.mean(d**2))))

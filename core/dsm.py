@@ -27,6 +27,7 @@ from .matcher import (MatchSettings, Pair, match_pair, rectify, rectifying_rotat
 from .photos import check_photo_size, read_gray
 from .progress import CancelCheck, Progress, check_cancel
 from .raster import Raster, group_median, grow_into
+from .stats import DsmStats
 from .surface import WaterSurface
 
 
@@ -38,10 +39,9 @@ class DsmResult:
     seconds: float
     notes: list[str] = field(default_factory=list)
 
-    def stats(self) -> dict:
+    def stats(self) -> DsmStats:
         v = self.raster.valid
-        return {"pairs": self.pairs, "points": self.points, "cells": int(v.size), "valid_cells": int(v.sum()),
-                "seconds": round(self.seconds, 2), "notes": list(self.notes)}
+        return DsmStats(self.pairs, self.points, int(v.size), int(v.sum()), round(self.seconds, 2), list(self.notes))
 
 
 def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float, float] = (1.0, 99.0)) -> tuple[float, float]:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -39,6 +39,7 @@ from .raycast import RaycastGrid
 from .resume import check_or_record, fingerprint
 from .runfolder import RunFolder
 from .settings import MODES, CorrectionSettings, check_threads
+from .stats import IterationStats, WarpSummary
 from .surface import WaterSurface
 
 # The loop's settings and checks, importable from here as before.
@@ -69,17 +70,6 @@ def _load_local(path: str, block: Block) -> Raster:
     return load_dsm(path, origin=block.origin)
 
 
-def _warp_summary(stats: list[dict]) -> dict:
-    keys = ("grid", "submerged", "dry", "no_dsm")
-    s = {k: int(sum(st.get(k, 0) for st in stats)) for k in keys}
-    s["photos"] = len(stats)
-    s["copied"] = int(sum(1 for st in stats if st.get("copied")))
-    s["refracted_miss"] = int(sum(st.get("refracted_miss", 0) for st in stats))
-    s["max_shift_px"] = float(max((st.get("max_shift_px", 0.0) for st in stats), default=0.0))
-    s["max_inverse_residual_px"] = float(max((st.get("inverse_residual_px", 0.0) for st in stats), default=0.0))
-    return s
-
-
 @dataclass
 class _Run:
     """The state one correction run carries between its steps."""
@@ -105,7 +95,8 @@ class _Run:
         return cb
 
     def finish_iteration(self, k: int, st: dict) -> Raster:
-        """Read back what was written (float32 on disk), so fresh and resumed runs go on identically."""
+        """Read back what was written (float32 on disk), so fresh and resumed runs go on identically;
+        the iteration's statistics (a dict, with the accuracy when there is a reference) join the report."""
         dsm = _load_local(self.folder.dsm(k), self.block)
         if self.reference is not None:
             st["accuracy"] = compare_surfaces(dsm, self.reference, self.settings.water_level, gsd=self.report["gsd"])
@@ -162,14 +153,14 @@ def _iterate(run: _Run, prev: Raster, resume_with: str | None) -> tuple[str, str
         st = _iteration(run, k, prev, resume_with)
         if st is None:
             return None
-        if "empty" in st:
-            return "stopped", st["empty"]
+        if isinstance(st, str):
+            return "stopped", st
         resume_with = None
-        prev = run.finish_iteration(k, st)
+        prev = run.finish_iteration(k, st.to_dict())
         diverged = divergence(run.report["iterations"]) if s.stop_on_divergence else None
         if diverged:
             return "stopped", diverged
-        ch = st.get("change", {}).get("mean_abs")
+        ch = st.change.mean_abs if st.change is not None else None
         if s.mode != "direct" and ch is not None and ch < tol and k < last:
             return f"converged after iteration {k}: mean absolute change {ch:.4f} m < tolerance {tol:.4f} m", None
     return "finished", None
@@ -199,7 +190,7 @@ def _provisional(run: _Run, provisional_dsm: str | None) -> Raster:
             res = build_dsm(run.block, cell=run.settings.cell, z_range=z_range, settings=run.settings.match,
                             threads=run.settings.threads, progress=run.stage(0, "matching"), cancelled=run.cancelled)
             dsm0 = res.raster
-            source = {"source": "embedded matcher, original photos", **res.stats()}
+            source = {"source": "embedded matcher, original photos", **asdict(res.stats())}
         if not dsm0.valid.any():
             raise InputError(provisional_dsm or run.block.source, "the provisional DSM has no valid cell: "
                              "nothing was written; give --dsm, or check the photos and --z-range")
@@ -220,66 +211,66 @@ def _provisional(run: _Run, provisional_dsm: str | None) -> Raster:
     return prev
 
 
-def _iteration(run: _Run, k: int, prev: Raster, resume_with: str | None) -> dict | None:
+def _iteration(run: _Run, k: int, prev: Raster, resume_with: str | None) -> IterationStats | str | None:
     """Iteration ``k`` (resumed when finished): its statistics; None while waiting for an external DSM;
-    a dict with ``empty`` when the new DSM came out empty (nothing of the iteration is kept)."""
+    why, when the new DSM came out empty (nothing of the iteration is kept)."""
     s, f = run.settings, run.folder
     if f.is_finished(k):
-        return read_json(f.stats(k))
+        return IterationStats.from_dict(read_json(f.stats(k)))
     os.makedirs(f.iteration(k), exist_ok=True)
     t0 = time.perf_counter()
-    st: dict = {"iteration": k, "mode": s.mode}
+    st = IterationStats(k, s.mode)
     if s.mode == "direct":
         res = build_dsm(run.block, grid=run.grid, cell=s.cell, z_range=run.z_range, surface=run.surface, ior=s.ior,
                         settings=s.match, threads=s.threads, progress=run.stage(k, "refracted matching"),
                         cancelled=run.cancelled)
-        new, st["dsm"] = res.raster, res.stats()
+        new, st.dsm = res.raster, asdict(res.stats())
     else:
         warped = _warp_iteration(run, k, prev, st)
-        st["warp_seconds"] = round(time.perf_counter() - t0, 2)
+        st.warp_seconds = round(time.perf_counter() - t0, 2)
         new = _external_dsm(run, k, warped, st, resume_with) if s.dsm_source == "external" else \
             _matched(run, k, warped, prev, st)
         if new is None:
             return None
     if not new.valid.any():
-        return {"empty": f"iteration {k}'s DSM came out empty (no cell matched); nothing of it was kept"}
+        return f"iteration {k}'s DSM came out empty (no cell matched); nothing of it was kept"
     _save_dsm(new, run.block, f.dsm(k))
-    st["change"] = surface_change(new, prev, s.water_level)
-    st["valid_share"] = float(new.valid.mean())
-    st["seconds"] = round(time.perf_counter() - t0, 2)
-    write_json(f.stats(k), st)
+    st.change = surface_change(new, prev, s.water_level)
+    st.valid_share = float(new.valid.mean())
+    st.seconds = round(time.perf_counter() - t0, 2)
+    write_json(f.stats(k), st.to_dict())
     return st
 
 
-def _matched(run: _Run, k: int, warped: Block, prev: Raster, st: dict) -> Raster:
+def _matched(run: _Run, k: int, warped: Block, prev: Raster, st: IterationStats) -> Raster:
     """The embedded matcher's DSM of iteration ``k``'s warped photos (over-relaxed when asked)."""
     s = run.settings
     t1 = time.perf_counter()
     check_cancel(run.cancelled, "the DSM of the warped photos")
     res = build_dsm(warped, grid=run.grid, cell=s.cell, z_range=_widen(run.z_range, prev), settings=s.match,
                     threads=s.threads, progress=run.stage(k, "matching"), cancelled=run.cancelled)
-    new, st["dsm"] = res.raster, res.stats()
-    st["dsm_seconds"] = round(time.perf_counter() - t1, 2)
+    new, st.dsm = res.raster, asdict(res.stats())
+    st.dsm_seconds = round(time.perf_counter() - t1, 2)
     if new.valid.any() and s.relaxation != 1.0:
         _save_dsm(res.raster, run.block, run.folder.matched_dsm(k))
         new = _relaxed(new, prev, s.water_level, s.relaxation)
     return new
 
 
-def _external_dsm(run: _Run, k: int, warped: Block, st: dict, resume_with: str | None) -> Raster | None:
+def _external_dsm(run: _Run, k: int, warped: Block, st: IterationStats, resume_with: str | None) -> Raster | None:
     """The DSM the user built from iteration ``k``'s photos, or None (the run waits for it)."""
     f = run.folder
     if not os.path.isfile(f.readme(k)):
         _export_for_external(warped, f, k)
     if resume_with is None:
-        write_json(f.waiting(k), st)
+        write_json(f.waiting(k), st.to_dict())
         run.report["status"] = f"waiting for an external DSM of iteration {k}"
         run.report["waiting_for"] = {"iteration": k, "photos": f.images(k), "cameras": f.colmap(k)}
         f.write_report(run.report)
         return None
     new = _load_local(resume_with, run.block)
     share = check_overlap(new, run.block, resume_with)
-    st["dsm"] = {"source": "external", "path": os.path.abspath(resume_with), "footprint_coverage": share}
+    st.dsm = {"source": "external", "path": os.path.abspath(resume_with), "footprint_coverage": share}
     return new
 
 
@@ -303,15 +294,15 @@ def _widen(z_range: tuple[float, float], prev: Raster) -> tuple[float, float]:
     return lo - 0.3 * (hi - lo) - 0.5, hi + 0.5
 
 
-def _warp_iteration(run: _Run, k: int, dsm: Raster, st: dict) -> Block:
+def _warp_iteration(run: _Run, k: int, dsm: Raster, st: IterationStats) -> Block:
     """Warp the original photos with ``dsm`` into iteration ``k``'s images; the warped block points at them."""
     s, f = run.settings, run.folder
     band = int(np.ceil(0.1 * max(dsm.shape)))       # carry the DSM's edges out by 10% of its size
     stats = warp_block(run.block, RaycastGrid(extended(dsm, band)), run.surface, s.ior, f.images(k),
                        f.warp_stats(k), s.warp, threads=s.threads, progress=run.stage(k, "warp"),
                        cancelled=run.cancelled)
-    st["warp"] = _warp_summary(stats)
-    if st["warp"]["copied"] == st["warp"]["photos"] and st["warp"]["submerged"] == 0:
+    st.warp = WarpSummary.of_photos(stats)
+    if st.warp.moved_nothing:
         run.report["notes"].append(f"iteration {k}: no photo moved (no grid ray reached the DSM below the "
                                    "water): check --water-level against the DSM's heights")
     images = [BlockImage(im.name, im.camera_id, im.pose, os.path.join(f.images(k), im.output_name), im.output_name)

@@ -149,7 +149,7 @@ def test_accuracy_statistics_by_hand():
     assert sea["me"] == pytest.approx(0.75) and sea["rmse"] == pytest.approx(np.sqrt((0.25 + 1.0) / 2))
     assert sea["rmse_gsd"] == pytest.approx(sea["rmse"] / 0.5) and acc["land"]["me"] == pytest.approx(0.5)
     ch = surface_change(dsm, ref, 0.0)
-    assert ch["cells"] == 2 and ch["mean"] == pytest.approx(0.75)
+    assert ch.cells == 2 and ch.mean == pytest.approx(0.75)
 
 
 def test_correction_settings_are_checked():
