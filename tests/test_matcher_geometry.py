@@ -1,0 +1,38 @@
+"""The dense matcher's geometry: rectification and triangulation are exact."""
+from __future__ import annotations
+
+import numpy as np
+
+from bathywarp.core.camera import Camera, Pose, project
+from bathywarp.core.matcher import rectify, triangulate_disparity
+
+DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+def test_rectification_and_triangulation_are_exact():
+    cam = Camera("OPENCV", 600, 400, np.array([520.0, 520.0, 301.0, 199.0, -0.05, 0.01, 0.0, 0.0]))
+    a = Pose(DOWN, np.array([0.0, 0.0, 50.0]))
+    tilt = np.radians(3.0)
+    rz = np.array([[np.cos(tilt), -np.sin(tilt), 0], [np.sin(tilt), np.cos(tilt), 0], [0, 0, 1]])
+    b = Pose(rz @ DOWN, np.array([1.0, 14.0, 50.5]))
+    rect = rectify(cam, a, cam, b, (45.0, 60.0))
+    point = np.array([2.0, 6.0, -3.0])
+    loc = (point - rect.centres[0]) @ rect.rotation                          # in the rectified frame of the left
+    loc_r = (point - rect.centres[1]) @ rect.rotation
+    u_l, v_l = rect.focal * loc[:2] / loc[2] + [rect.cx[0], rect.cy]
+    u_r, v_r = rect.focal * loc_r[:2] / loc_r[2] + [rect.cx[1], rect.cy]
+    assert abs(v_l - v_r) < 1e-9                                             # epipolar lines are rows
+    # The maps send the rectified pixel to where the photo sees the point (OpenCV pixels).
+    col, row = int(round(u_l)), int(round(v_l))
+    for k, pose, u in ((0, a, u_l), (1, b, u_r)):
+        mx, my = rect.maps[k]
+        c = int(round(u))
+        ray_pt = rect.centres[k] + np.array([(c - rect.cx[k]) / rect.focal, (row - rect.cy) / rect.focal, 1.0]) @ rect.rotation.T
+        expect = project(cam, pose, ray_pt[None])[0] - 0.5
+        assert np.allclose([mx[row, c], my[row, c]], expect, atol=1e-3)
+    disp = np.full((rect.size[1], rect.size[0]), np.nan, np.float32)
+    disp[row, col] = u_l - u_r - (u_l - col)                                # the disparity at that pixel
+    straight = triangulate_disparity(rect, disp)
+    ray_l = rect.rays(np.array([float(col)]), np.array([float(row)]), 0)[0]
+    assert np.linalg.norm(np.cross(straight[0] - rect.centres[0], ray_l)) / np.linalg.norm(ray_l) < 1e-6
+    assert abs((straight[0] - rect.centres[0]) @ rect.rotation[:, 2] - loc[2]) < 0.2
