@@ -241,7 +241,8 @@ class BATHYWARP_OT_run_correction(bpy.types.Operator):
         resume = convert.abspath(s.resume_with) or None
         ref = convert.abspath(s.reference_path)
         validate(block, settings, {"--dsm": dsm, "--resume-with": resume, "--reference": ref or None})
-        reference = convert.load_raster(ref, convert.block_origin(s)) if ref else None
+        reference, dsm, resume = (convert.load_raster(p, convert.block_origin(s)) if p else None
+                                  for p in (ref, dsm, resume))
 
         def work(progress, cancelled):
             return run_correction(block, out, settings, provisional_dsm=dsm, resume_with=resume,

@@ -166,12 +166,17 @@ def add_compare(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_compare(args: argparse.Namespace) -> dict:
+    from ..core.checkpoints import read_checkpoints
     from ..core.compare import compare_methods
+    from ..core.loaders import load_dsm
     from ..core.progress import ProgressBar
 
     block = block_from(args)
-    res = compare_methods(block, args.out, args.water_level, ior_from(args), args.checkpoints, args.reference,
-                          args.iterations, progress=None if args.json else ProgressBar("compare"))
+    check_out(args, block, args.out)
+    cps = read_checkpoints(args.checkpoints, block.origin) if args.checkpoints else None
+    ref = load_dsm(args.reference, origin=block.origin) if args.reference else None
+    res = compare_methods(block, args.out, args.water_level, ior_from(args), cps, ref, args.iterations,
+                          progress=None if args.json else ProgressBar("compare"), checkpoints_file=args.checkpoints)
     if not args.json:
         print(f"{'method':44s} {'cp RMSE':>8} {'cp ME':>8} {'ref RMSE':>9} {'ref ME':>8} {'GSD':>6}")
         for r in res["rows"]:

@@ -214,8 +214,9 @@ def _run_correct(args: argparse.Namespace) -> dict:
     validate(block, settings, {"--dsm": args.dsm, "--resume-with": args.resume_with, "--reference": args.reference},
              args.max_pixels, args.max_cells)
     check_out(args, block, args.out)
-    reference = load_dsm_for(args.reference, args, block.origin) if args.reference else None
-    rep = run_correction(block, args.out, settings, provisional_dsm=args.dsm, resume_with=args.resume_with,
+    reference, provisional, resume_with = (load_dsm_for(p, args, block.origin) if p else None
+                                           for p in (args.reference, args.dsm, args.resume_with))
+    rep = run_correction(block, args.out, settings, provisional_dsm=provisional, resume_with=resume_with,
                          reference=reference, progress=None if args.json else ProgressBar("correct"),
                          max_pixels=args.max_pixels, max_cells=args.max_cells)
     if not args.json:

@@ -11,7 +11,7 @@ import os
 
 from .block import Block
 from .cf import apply_factor, fit_factor, pair_depths
-from .checkpoints import read_checkpoints
+from .checkpoints import CheckPoints
 from .dietrich import per_point_correction
 from .errors import SettingsError
 from .accuracy import compare_surfaces
@@ -20,17 +20,19 @@ from .io_geotiff import write_geotiff
 from .loaders import load_dsm
 from .pipeline import CorrectionSettings, run_correction
 from .progress import Progress
+from .raster import Raster
 from .runfolder import RunFolder
 from . import report_html as rh
 
 
-def compare_methods(block: Block, out: str, water_level: float, ior: float, checkpoints: str | None,
-                    reference: str | None, iterations: int = 3, progress: Progress | None = None) -> dict:
-    if not (checkpoints or reference):
+def compare_methods(block: Block, out: str, water_level: float, ior: float, cps: CheckPoints | None,
+                    ref: Raster | None, iterations: int = 3, progress: Progress | None = None,
+                    checkpoints_file: str | None = None) -> dict:
+    """Every correction from one provisional DSM, against check points ``cps`` and/or a reference
+    surface ``ref`` (both in the block's frame; ``checkpoints_file`` names them in messages)."""
+    if cps is None and ref is None:
         raise SettingsError("compare needs a reference: --checkpoints and/or --reference")
     o = block.origin
-    cps = read_checkpoints(checkpoints, o) if checkpoints else None
-    ref = load_dsm(reference, origin=o) if reference else None
     runs = {}
     runs["snell"] = run_correction(block, os.path.join(out, "snell"),
                                    CorrectionSettings(water_level, ior, "snell", iterations, 0.0), progress=progress)
@@ -43,7 +45,7 @@ def compare_methods(block: Block, out: str, water_level: float, ior: float, chec
     surfaces = {"uncorrected": dsm0, "depth x 1.34": apply_factor(dsm0, water_level, 1.34)[0]}
     notes = []
     if cps is not None:
-        pairs = pair_depths(cps.ids, cps.xyz, dsm0, water_level, path=checkpoints)
+        pairs = pair_depths(cps.ids, cps.xyz, dsm0, water_level, path=checkpoints_file)
         c = fit_factor(pairs.apparent, pairs.real)
         surfaces[f"fitted c = {c:.3f}"] = apply_factor(dsm0, water_level, c)[0]
         notes.append(f"c fitted by least squares on all {len(pairs.ids)} submerged check points; see calibrate-cf "

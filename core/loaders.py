@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 
 import numpy as np
 
@@ -68,4 +69,4 @@ def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np
     if origin is not None:
         o = np.asarray(origin, dtype=np.float64)
         raster = raster.shifted(-o[0], -o[1], -o[2])
-    return raster
+    return replace(raster, source=path)

@@ -104,18 +104,24 @@ class _Run:
         return dsm
 
 
-def run_correction(block: Block, out: str, settings: CorrectionSettings, provisional_dsm: str | None = None,
-                   resume_with: str | None = None, reference: Raster | None = None,
+def run_correction(block: Block, out: str, settings: CorrectionSettings, provisional_dsm: Raster | str | None = None,
+                   resume_with: Raster | str | None = None, reference: Raster | None = None,
                    progress: Progress | None = None, cancelled: CancelCheck | None = None,
                    max_pixels: int = DEFAULT_MAX_PIXELS, max_cells: int = DEFAULT_MAX_CELLS) -> dict:
     """Run (or resume) the loop; returns the report (also written to OUT/report.json).
 
-    Nothing is written before :func:`~.checks.validate` passes; one process at a time
-    holds the run folder.
+    ``provisional_dsm`` and ``resume_with`` are DSMs in the block's frame, loaded by the
+    caller (a path is loaded here, for scripts). Nothing is written before
+    :func:`~.checks.validate` passes; one process at a time holds the run folder.
     """
-    validate(block, settings, {"--dsm": provisional_dsm, "--resume-with": resume_with}, max_pixels, max_cells)
-    check_output(out, {"--images": _photos_root(block), "--cameras": block.source, "--dsm": provisional_dsm,
-                       "--resume-with": resume_with})
+    validate(block, settings, {"--dsm": provisional_dsm if isinstance(provisional_dsm, str) else None,
+                               "--resume-with": resume_with if isinstance(resume_with, str) else None},
+             max_pixels, max_cells)
+    provisional_dsm, resume_with = (_load_local(d, block) if isinstance(d, str) else d
+                                    for d in (provisional_dsm, resume_with))
+    check_output(out, {"--images": _photos_root(block), "--cameras": block.source,
+                       "--dsm": provisional_dsm.source if provisional_dsm is not None else None,
+                       "--resume-with": resume_with.source if resume_with is not None else None})
     folder = RunFolder(out)
     with folder.lock():
         fp = fingerprint(block, settings, provisional_dsm)
@@ -144,7 +150,7 @@ def _tolerance(settings: CorrectionSettings, gsd: float) -> float:
     return settings.tolerance if settings.tolerance is not None else gsd
 
 
-def _iterate(run: _Run, prev: Raster, resume_with: str | None) -> tuple[str, str | None] | None:
+def _iterate(run: _Run, prev: Raster, resume_with: Raster | None) -> tuple[str, str | None] | None:
     """Iterations 1..K until converged, diverged or done: (status, why it diverged); None while waiting."""
     s = run.settings
     tol = _tolerance(s, run.report["gsd"])
@@ -174,15 +180,15 @@ def _photos_root(block: Block) -> str | None:
     return None
 
 
-def _provisional(run: _Run, provisional_dsm: str | None) -> Raster:
+def _provisional(run: _Run, provisional_dsm: Raster | None) -> Raster:
     """Iteration 0, the provisional DSM: given, or matched from the original photos."""
     f = run.folder
     z_range = run.settings.z_range
     if not f.is_finished(0):
         t0 = time.perf_counter()
-        if provisional_dsm:
-            dsm0 = _load_local(provisional_dsm, run.block)
-            source = {"source": "given", "path": os.path.abspath(provisional_dsm)}
+        if provisional_dsm is not None:
+            dsm0 = provisional_dsm
+            source = {"source": "given", "path": os.path.abspath(dsm0.source) if dsm0.source else None}
         else:
             check_cancel(run.cancelled, "the provisional DSM")
             if z_range is None:
@@ -192,9 +198,9 @@ def _provisional(run: _Run, provisional_dsm: str | None) -> Raster:
             dsm0 = res.raster
             source = {"source": "embedded matcher, original photos", **asdict(res.stats())}
         if not dsm0.valid.any():
-            raise InputError(provisional_dsm or run.block.source, "the provisional DSM has no valid cell: "
+            raise InputError(dsm0.source or run.block.source, "the provisional DSM has no valid cell: "
                              "nothing was written; give --dsm, or check the photos and --z-range")
-        check_overlap(dsm0, run.block, provisional_dsm or f.dsm(0))
+        check_overlap(dsm0, run.block, dsm0.source or f.dsm(0))
         os.makedirs(f.iteration(0), exist_ok=True)
         _save_dsm(dsm0, run.block, f.dsm(0))
         write_json(f.stats(0), {"iteration": 0, **source, "valid_share": float(dsm0.valid.mean()),
@@ -211,7 +217,7 @@ def _provisional(run: _Run, provisional_dsm: str | None) -> Raster:
     return prev
 
 
-def _iteration(run: _Run, k: int, prev: Raster, resume_with: str | None) -> IterationStats | str | None:
+def _iteration(run: _Run, k: int, prev: Raster, resume_with: Raster | None) -> IterationStats | str | None:
     """Iteration ``k`` (resumed when finished): its statistics; None while waiting for an external DSM;
     why, when the new DSM came out empty (nothing of the iteration is kept)."""
     s, f = run.settings, run.folder
@@ -257,7 +263,7 @@ def _matched(run: _Run, k: int, warped: Block, prev: Raster, st: IterationStats)
     return new
 
 
-def _external_dsm(run: _Run, k: int, warped: Block, st: IterationStats, resume_with: str | None) -> Raster | None:
+def _external_dsm(run: _Run, k: int, warped: Block, st: IterationStats, resume_with: Raster | None) -> Raster | None:
     """The DSM the user built from iteration ``k``'s photos, or None (the run waits for it)."""
     f = run.folder
     if not os.path.isfile(f.readme(k)):
@@ -268,10 +274,10 @@ def _external_dsm(run: _Run, k: int, warped: Block, st: IterationStats, resume_w
         run.report["waiting_for"] = {"iteration": k, "photos": f.images(k), "cameras": f.colmap(k)}
         f.write_report(run.report)
         return None
-    new = _load_local(resume_with, run.block)
-    share = check_overlap(new, run.block, resume_with)
-    st.dsm = {"source": "external", "path": os.path.abspath(resume_with), "footprint_coverage": share}
-    return new
+    share = check_overlap(resume_with, run.block, resume_with.source or "--resume-with")
+    st.dsm = {"source": "external", "path": os.path.abspath(resume_with.source) if resume_with.source else None,
+              "footprint_coverage": share}
+    return resume_with
 
 
 def _relaxed(new: Raster, prev: Raster, water_level: float, omega: float) -> Raster:

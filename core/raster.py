@@ -7,7 +7,7 @@ centre of its cell. Readers of pixel-is-point files (GeoTIFF RasterPixelIsPoint,
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -27,6 +27,7 @@ class Raster:
     dy: float
     crs: str | None = None
     nodata: float | None = None  # the value used for NaN cells when written to a file
+    source: str | None = field(default=None, compare=False, repr=False)   # the file it was read from
 
     def __post_init__(self) -> None:
         data = np.asarray(self.data, dtype=np.float64)
@@ -112,10 +113,11 @@ class Raster:
         return replace(self, data=self.data + dz, x0=self.x0 + dx, y0=self.y0 + dy)
 
     def with_data(self, data: ArrayLike) -> "Raster":
+        """Other values on the same grid (a derived raster: it no longer comes from the file)."""
         data = np.asarray(data, dtype=np.float64)
         if data.shape != self.shape:
             raise SettingsError(f"new raster data has shape {data.shape}, expected {self.shape}")
-        return replace(self, data=data)
+        return replace(self, data=data, source=None)
 
     @classmethod
     def empty(cls, xmin: float, ymax: float, cols: int, rows: int, cell: float, crs: str | None = None) -> "Raster":

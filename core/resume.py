@@ -4,17 +4,20 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+
+import numpy as np
 from dataclasses import asdict
 
 from .atomic import read_json, write_json
 from .block import Block
 from .errors import SettingsError
 from .outputs import real
+from .raster import Raster
 from .runfolder import RunFolder
 from .settings import CorrectionSettings
 
 
-def fingerprint(block: Block, settings: CorrectionSettings, provisional: str | None) -> dict:
+def fingerprint(block: Block, settings: CorrectionSettings, provisional: Raster | None) -> dict:
     """What a resumed run must share with the run in the folder: content and real paths, not spellings."""
     keep = asdict(settings)
     for k in ("iterations", "tolerance", "threads", "stop_on_divergence"):
@@ -23,8 +26,16 @@ def fingerprint(block: Block, settings: CorrectionSettings, provisional: str | N
     keep["cameras"] = real(block.source) if block.source else None
     keep["cameras_digest"] = block_digest(block)
     keep["photos"] = sorted(real(im.path) for im in block.images if im.path)
-    keep["provisional_dsm"] = real(provisional) if provisional else None
+    keep["provisional_dsm"] = None if provisional is None else (
+        real(provisional.source) if provisional.source else "sha256:" + raster_digest(provisional))
     return keep
+
+
+def raster_digest(raster: Raster) -> str:
+    """A digest of a raster's values and georeference (for a DSM handed over in memory)."""
+    h = hashlib.sha256(np.ascontiguousarray(raster.data, dtype=np.float64).tobytes())
+    h.update(np.array([raster.x0, raster.y0, raster.dx, raster.dy], dtype=np.float64).tobytes())
+    return h.hexdigest()[:32]
 
 
 def block_digest(block: Block) -> str:

@@ -91,3 +91,29 @@ def test_snell_loop_converges_on_refracted_photos(wet, survey, tmp_path):
                            reference=truth)
     assert [it["accuracy"]["seabed"]["rmse"] for it in again["iterations"]] == \
         [it["accuracy"]["seabed"]["rmse"] for it in rep["iterations"]]   # resumed exactly
+
+
+def test_compare_verb_tables_every_method(wet, survey, tmp_path, run_cli):
+    """``bathywarp compare`` end to end (the demo's table): every method, against check points and truth."""
+    import json
+    import os
+
+    from bathywarp.core.checkpoints import write_checkpoints
+    from bathywarp.core.io_colmap import write_colmap
+    from bathywarp.core.io_geotiff import write_geotiff
+    from bathywarp.sim.scene import check_points
+
+    sv, truth, gsd = survey
+    write_colmap(wet, str(tmp_path / "colmap"))
+    write_geotiff(truth, str(tmp_path / "truth.tif"))
+    write_checkpoints(str(tmp_path / "cps.csv"), check_points(sv.terrain, wet, 30, 1))
+    photos = os.path.dirname(wet.images[0].path)
+    code, out, err = run_cli("compare", "--images", photos, "--cameras", str(tmp_path / "colmap"), "--water-level",
+                             "0", "--ior", str(N), "--checkpoints", str(tmp_path / "cps.csv"), "--reference",
+                             str(tmp_path / "truth.tif"), "--iterations", "2", "--out", str(tmp_path / "cmp"), "--json")
+    assert code == 0, err
+    rows = {r["method"].split(",")[0]: r for r in json.loads(out.splitlines()[-1])["rows"]}
+    assert {"uncorrected", "depth x 1.34", "snell warp", "paper warp", "direct refracted matching"} <= set(rows)
+    assert rows["snell warp"]["ref_rmse"] < 0.5 * rows["uncorrected"]["ref_rmse"]
+    assert rows["direct refracted matching"]["ref_rmse"] < 0.5 * rows["uncorrected"]["ref_rmse"]
+    assert (tmp_path / "cmp" / "compare.html").stat().st_size > 1000
