@@ -1,0 +1,166 @@
+"""Refraction-aware re-orientation of a block from its SfM tie points, and the model it writes.
+
+:func:`reorient` takes tie-point tracks (:mod:`.tracks`) of poses made with straight
+rays (plain SfM soaks the refraction into them), and runs the refraction-aware
+bundle adjustment (:func:`.adjust.adjust`): seabed points projected through the
+water plane, land points straight, camera positions as the datum. Poses made
+elsewhere without tie points (a Metashape XML) get their tracks from
+:func:`.tracks.triangulate_known`: SIFT, matching and triangulation with the poses held.
+:func:`update_reconstruction` and :func:`write_model` put the result back into a
+COLMAP model that ``pycolmap.Reconstruction(MODEL)`` reads.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+from numpy.typing import ArrayLike, NDArray
+
+from .adjust import DEFAULT_POSITION_SIGMA, AdjustResult, AdjustSettings, adjust, rotation_error_deg
+from .atomic import umask, write_json
+from .block import Block
+from .camera import project
+from .errors import InputError, SettingsError
+from .io_colmap import GEOREF_FILE
+from .progress import Progress, no_progress
+from .tracks import Tracks
+from .twomedia import project_two_media
+
+#: Fewer tie points below the water than this (and than this share of them) are strays, not a seabed.
+MIN_SEABED, MIN_SEABED_SHARE = 10, 0.005
+#: The adjustment :func:`reorient` runs by default: SIFT tracks hold a few wrong matches.
+REORIENT_SETTINGS = AdjustSettings(refraction=True, loss="soft_l1", f_scale=3.0)
+
+
+@dataclass(frozen=True)
+class ReorientResult:
+    """The re-oriented block, the adjustment behind it and a JSON-ready summary (with per-camera changes)."""
+
+    block: Block
+    adjustment: AdjustResult
+    summary: dict
+
+
+def check_water(centres: ArrayLike, names: list[str], water_level: float) -> None:
+    """Refuse a water plane at or above any camera centre (N, 3), naming the lowest cameras."""
+    z = np.asarray(centres, np.float64).reshape(-1, 3)[:, 2]
+    h = z - float(water_level)
+    if np.all(h > 0):
+        return
+    low = [f"{names[i]} (z {z[i]:.3f})" for i in np.argsort(h)[:3] if h[i] <= 0]
+    raise SettingsError(f"the water level {water_level:g} is not below the cameras: {', '.join(low)} "
+                        "at or under it; the water level is a height in the block's coordinates")
+
+
+def reorient(block: Block, tracks: Tracks, water_level: float, ior: float, positions: ArrayLike | None = None,
+             position_sigma: ArrayLike = DEFAULT_POSITION_SIGMA, settings: AdjustSettings = REORIENT_SETTINGS,
+             progress: Progress | None = None) -> ReorientResult:
+    """Adjust ``block`` on ``tracks`` with refraction at the plane z = ``water_level`` (index ``ior``).
+
+    ``positions`` (M, 3) in the local frame (NaN rows: none) are the datum with
+    ``position_sigma`` metres; without them the block's own camera centres are. The
+    tie points start from the refracted intersection of their tracks at the given
+    poses. Refused: the water at or above a camera; no seabed (fewer tie points below the
+    water than :data:`MIN_SEABED` and :data:`MIN_SEABED_SHARE` of them).
+    """
+    say = progress or no_progress
+    check_water(block.centres, block.names, water_level)
+    obs, pts = tracks.observations, tracks.points
+    wet = int(np.sum(pts[:, 2] < water_level))
+    if wet < max(MIN_SEABED, int(np.ceil(MIN_SEABED_SHARE * len(pts)))):
+        low = float(pts[:, 2].min()) if len(pts) else float("nan")
+        raise InputError(None, f"no seabed tie points: {wet} of the {len(pts)} tie points lie below the water level "
+                         f"{water_level:g} (the lowest at {low:.3f}); nothing for the refraction to correct: "
+                         "check --water-level, or keep the plain model")
+    prior = block.centres if positions is None else np.asarray(positions, np.float64).reshape(-1, 3)
+    say(0, 1, f"refraction-aware adjustment: {len(block.images)} photos, {len(pts)} tie points ({wet} seabed)")
+    rms_input = _rms(block, obs, pts)
+    res = adjust(block, obs, water_level, ior, positions=prior, position_sigma=position_sigma, settings=settings)
+    say(1, 1, f"adjusted: RMS {res.summary['rms_px']:.3f} px")
+    before, after = [im.pose for im in block.images], res.poses
+    rot = rotation_error_deg(before, after)
+    move = np.linalg.norm(res.block.centres - block.centres, axis=1)
+    cameras = [{"name": im.name, "rotation_deg": float(r), "centre_m": float(m), "rms_px": float(e)}
+               for im, r, m, e in zip(block.images, rot, move, res.image_rms)]
+    summary = {"water_level": float(water_level), "ior": float(ior), "photos": len(block.images),
+               "tie_points": len(pts), "seabed_points": res.summary["seabed_points"],
+               "land_points": res.summary["land_points"], "observations": len(obs),
+               "rms_input_px": rms_input, "rms_refracted_before_px": _rms(block, obs, None, water_level, ior),
+               "rms_after_px": res.summary["rms_px"], "datum": "positions" if positions is not None else "input",
+               "rotation_change_max_deg": float(rot.max()), "centre_change_max_m": float(move.max()),
+               "cameras": cameras, "adjustment": res.summary, "dropped": tracks.dropped}
+    return ReorientResult(res.block, res, summary)
+
+
+def _rms(block: Block, obs, pts: NDArray[np.float64] | None, water_level: float | None = None,
+         ior: float | None = None) -> float:
+    """RMS reprojection (px): straight of ``pts``, or through the water of the refracted intersections."""
+    if pts is None:
+        from .adjust import triangulate_tracks
+
+        pts, _ = triangulate_tracks(block, obs, water_level, ior)
+    err = np.full(len(obs), np.nan)
+    for i, im in enumerate(block.images):
+        sel = np.flatnonzero(obs.image == i)
+        if not sel.size:
+            continue
+        p = pts[obs.point[sel]]
+        cam = block.camera_of(im)
+        px = project(cam, im.pose, p) if water_level is None else project_two_media(cam, im.pose, p, water_level, ior)
+        err[sel] = np.sum((px - obs.xy[sel]) ** 2, axis=1)
+    return float(np.sqrt(np.nanmean(err))) if np.isfinite(err).any() else float("nan")
+
+
+def update_reconstruction(rec: pycolmap.Reconstruction, result: ReorientResult, tracks: Tracks) -> None:
+    """Put the adjusted poses and tie points into ``rec`` (in the block's local frame); points the
+    adjustment left out are deleted."""
+    by_name = {im.name: im for im in result.block.images}
+    for im in rec.images.values():
+        if im.has_pose and im.name in by_name:
+            r, t = by_name[im.name].pose.cam_from_world
+            rec.frames[im.frame_id].set_cam_from_world(im.camera_id, pycolmap.Rigid3d(np.hstack([r, t[:, None]])))
+    for cid, cam in result.block.cameras.items():
+        if cid in rec.cameras:
+            rec.cameras[cid].params = cam.params.tolist()
+    adj = result.adjustment
+    for k, pid in enumerate(tracks.point_ids.tolist()):
+        if adj.used[k]:
+            rec.points3D[pid].xyz = adj.points[k]
+        else:
+            rec.delete_point3D(pid)
+
+
+def write_model(rec: pycolmap.Reconstruction, path: str | os.PathLike[str], origin: ArrayLike = (0.0, 0.0, 0.0),
+                crs: str | None = None) -> None:
+    """Write ``rec`` (binary) and its georeference (``bathywarp_georef.json``) as the folder ``path``.
+
+    The model is written complete beside ``path`` first; an old model there is moved
+    aside, the new one renamed into place, and the old one removed only then (it
+    comes back when the rename fails).
+    """
+    path = os.fspath(path)
+    parent = os.path.dirname(os.path.abspath(path))
+    os.makedirs(parent, exist_ok=True)
+    new = tempfile.mkdtemp(prefix=".colmap-", dir=parent)
+    old = None
+    try:
+        rec.write(new)
+        write_json(os.path.join(new, GEOREF_FILE), {"origin": np.asarray(origin, np.float64).reshape(3).tolist(),
+                                                    "crs": crs})
+        os.chmod(new, 0o777 & ~umask())
+        if os.path.isdir(path):
+            old = tempfile.mkdtemp(prefix=".colmap-", dir=parent)
+            os.replace(path, os.path.join(old, "previous"))
+        os.replace(new, path)
+    except BaseException:
+        if old is not None and not os.path.exists(path):
+            os.replace(os.path.join(old, "previous"), path)
+        shutil.rmtree(new, ignore_errors=True)
+        raise
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
