@@ -13,7 +13,7 @@ import sys
 from typing import Callable
 
 from ..core.errors import describe, fault_line, is_user_fault
-from . import accuracy, correct, plan, simulate
+from . import accuracy, correct, orient, plan, simulate
 from .flags import Formatter
 
 PROG = "bathywarp"
@@ -63,7 +63,8 @@ Run 'bathywarp VERB --help' for the manual of a verb.
 
 VERBS: list[Callable[[argparse._SubParsersAction], None]] = [
     plan.add_theory, plan.add_index, simulate.add_simulate, correct.add_warp, correct.add_dsm, correct.add_correct,
-    accuracy.add_calibrate, accuracy.add_evaluate, accuracy.add_compare]
+    accuracy.add_calibrate, accuracy.add_evaluate, accuracy.add_compare,
+    orient.add_sfm, orient.add_reorient]
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
