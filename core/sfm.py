@@ -22,7 +22,7 @@ import os
 from itertools import combinations
 from math import comb
 from dataclasses import dataclass, field
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 import pycolmap
@@ -33,8 +33,8 @@ from .camera import Camera
 from .errors import InputError, SettingsError
 from .limits import DEFAULT_MAX_PIXELS, check_pixels
 from .photos import PHOTO_EXTENSIONS, image_size
-from .progress import CancelCheck, Progress, check_cancel, no_progress
-from .tracks import FeatureSettings, cancel_token, extract, match, pycolmap_quiet
+from .progress import CancelCheck, Progress, no_progress
+from .tracks import FeatureSettings, cancellable, extract, match, pycolmap_quiet
 
 
 @dataclass(frozen=True)
@@ -246,7 +246,8 @@ def run_sfm(photos: str, positions: dict[str, tuple[NDArray[np.float64], float]]
     ``work``: an existing folder for the feature database and the raw models (the
     caller removes it). ``calibration``: held fixed (refused when its size is not the
     photos'); None: self-calibrated. Progress: features, matching, one step per
-    registered photo, the georeference; ``cancelled`` is polled throughout.
+    registered photo, the georeference; ``cancelled`` is polled throughout and stops the work
+    at the end of the stage (:func:`.tracks.cancellable`).
     """
     say = progress or no_progress
     names = list_photos(photos)
@@ -259,17 +260,14 @@ def run_sfm(photos: str, positions: dict[str, tuple[NDArray[np.float64], float]]
     total = len(names) + 3
     database = os.path.join(work, "database.db")
     xyz = {k: v[0] for k, v in positions.items()}
-    with pycolmap_quiet(), cancel_token(cancelled) as token:
+    with pycolmap_quiet():
         say(0, total, f"SIFT features of {len(names)} photos")
-        extract(database, photos, names, calibration, settings.features, token, model=settings.camera_model)
-        check_cancel(cancelled, "feature extraction")
+        extract(database, photos, names, calibration, settings.features, cancelled, model=settings.camera_model)
         say(1, total, "matching")
-        how = match(database, xyz, settings.features, token)
-        check_cancel(cancelled, "matching")
+        how = match(database, xyz, settings.features, cancelled)
         say(2, total, "incremental mapping")
-        models = _map(database, photos, work, calibration is not None, settings, token,
+        models = _map(database, photos, work, calibration is not None, settings, cancelled,
                       lambda k: say(min(2 + k, total - 1), total, f"mapping: {k} more photo(s) registered"))
-        check_cancel(cancelled, "mapping")
     rec = max(models, key=lambda r: (r.num_reg_images(), r.num_points3D()))
     registered = {im.name for im in rec.images.values() if im.has_pose}
     unregistered = [n for n in names if n not in registered]
@@ -298,23 +296,28 @@ def run_sfm(photos: str, positions: dict[str, tuple[NDArray[np.float64], float]]
     return SfmResult(rec, block, sim, unregistered, notes, summary)
 
 
-def _map(database: str, photos: str, work: str, fixed: bool, settings: SfmSettings,
-         token: pycolmap.CancellationToken, step) -> list[pycolmap.Reconstruction]:
-    """Incremental mapping; the models it made (refused, with the features per photo, when none)."""
+def _map(database: str, photos: str, work: str, fixed: bool, settings: SfmSettings, cancelled: CancelCheck | None,
+         step: Callable[[int], None]) -> list[pycolmap.Reconstruction]:
+    """Incremental mapping (``step(k)`` after the k-th photo added, on the caller's thread); the models it
+    made (refused, with the features per photo, when none)."""
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads, opts.random_seed, opts.extract_colors = settings.features.threads, settings.features.seed, False
     opts.min_model_size = 3
     if fixed:
         opts.ba_refine_focal_length = opts.ba_refine_principal_point = opts.ba_refine_extra_params = False
         opts.mapper.abs_pose_refine_focal_length = opts.mapper.abs_pose_refine_extra_params = False
-    count = [0]
+    count, shown = [0], [0]
 
-    def next_image() -> None:
+    def added() -> None:                 # pycolmap's thread: only count
         count[0] += 1
-        step(count[0])
 
-    models = pycolmap.incremental_mapping(database, photos, os.path.join(work, "sparse"), opts,
-                                          next_image_callback=next_image, cancellation_token=token)
+    def poll() -> None:                  # the caller's thread: report
+        if count[0] != shown[0]:
+            shown[0] = count[0]
+            step(shown[0])
+
+    models = cancellable(lambda: pycolmap.incremental_mapping(
+        database, photos, os.path.join(work, "sparse"), opts, next_image_callback=added), cancelled, "mapping", poll)
     models = [r for r in models.values() if r.num_reg_images() >= 2]
     if not models:
         db = pycolmap.Database.open(database)

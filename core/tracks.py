@@ -2,7 +2,8 @@
 
 :func:`extract` and :func:`match` fill a COLMAP feature database on the CPU
 (exhaustive matching up to :attr:`FeatureSettings.exhaustive_max` photos, spatial
-beyond: each photo with its nearest neighbours by position, written as pose priors);
+beyond: each photo with its nearest neighbours by position, written as pose priors),
+each pycolmap stage in a worker thread that :func:`cancellable` watches;
 :func:`triangulate_known` turns them into tracks for a block whose poses are known.
 
 A reconstruction's 3D points carry their tracks, (image id, 2D point index) pairs;
@@ -21,9 +22,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import threading
 from dataclasses import dataclass, field, replace
-from typing import Iterator
+from typing import Callable, Iterator, TypeVar
 
 import numpy as np
 import pycolmap
@@ -32,9 +34,11 @@ from numpy.typing import ArrayLike, NDArray
 from .adjust import Observations
 from .block import Block
 from .camera import Camera, project
-from .errors import InputError, SettingsError
+from .errors import Cancelled, InputError, SettingsError
 from .io_colmap import to_reconstruction
-from .progress import CancelCheck, Progress, check_cancel, no_progress
+from .progress import CancelCheck, Progress, no_progress
+
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -158,29 +162,52 @@ def pycolmap_quiet() -> Iterator[None]:
         pycolmap.logging.minloglevel = old
 
 
-@contextlib.contextmanager
-def cancel_token(cancelled: CancelCheck | None) -> Iterator[pycolmap.CancellationToken]:
-    """A pycolmap cancellation token set when ``cancelled()`` turns true (polled every 0.2 s)."""
-    token = pycolmap.CancellationToken()
-    stop = threading.Event()
+def cancellable(call: Callable[[], T], cancelled: CancelCheck | None, what: str,
+                poll: Callable[[], None] | None = None) -> T:
+    """``call()`` (a pycolmap stage) in a worker thread, while this thread checks ``cancelled()`` and runs
+    ``poll()`` every 0.2 s, so that callbacks stay on the thread that gave them.
 
-    def watch() -> None:
-        while not stop.wait(0.2):
-            if cancelled is not None and cancelled():
-                token.cancel()
-                return
+    A stage is not stopped half-way: pycolmap 4.2.1's cancellation token, set while it
+    matched or mapped, aborted the process soon after (std::terminate) in 6 of 8 tries. Cancelling raises :class:`~.errors.Cancelled` once the stage is over; a
+    first Ctrl-C waits for it too (and says so), a second one leaves at once.
+    """
+    box: dict = {}
+    done = threading.Event()     # not Thread.is_alive: an interrupted join() marks the thread stopped
 
-    thread = threading.Thread(target=watch, daemon=True)
-    if cancelled is not None:
-        thread.start()
-    try:
-        yield token
-    finally:
-        stop.set()
+    def work() -> None:
+        try:
+            box["value"] = call()
+        except BaseException as exc:  # handed to the caller's thread
+            box["error"] = exc
+        finally:
+            done.set()
+
+    threading.Thread(target=work, name=f"pycolmap {what}", daemon=True).start()
+    stop = interrupted = False
+    while not done.is_set():
+        try:
+            done.wait(0.2)
+        except KeyboardInterrupt:
+            if interrupted:
+                raise
+            interrupted = True
+            print(f"stopping after the {what} (pycolmap cannot be stopped half-way); interrupt again to leave "
+                  "at once", file=sys.stderr)
+            continue
+        if poll is not None:
+            poll()
+        stop = stop or (cancelled is not None and cancelled())
+    if interrupted:
+        raise KeyboardInterrupt
+    if "error" in box:
+        raise box["error"]
+    if stop:
+        raise Cancelled(f"cancelled during the {what}")
+    return box.get("value")
 
 
 def extract(database: str, folder: str, names: list[str], camera: Camera | None, settings: FeatureSettings,
-            token: pycolmap.CancellationToken, camera_id: int | None = None, model: str = "SIMPLE_RADIAL") -> None:
+            cancelled: CancelCheck | None = None, camera_id: int | None = None, model: str = "SIMPLE_RADIAL") -> None:
     """SIFT features of ``names`` into ``database``, all on one camera: ``camera`` (its model and parameters),
     the database's ``camera_id``, or a new camera of ``model`` to self-calibrate."""
     reader = pycolmap.ImageReaderOptions()
@@ -192,13 +219,13 @@ def extract(database: str, folder: str, names: list[str], camera: Camera | None,
     options = pycolmap.FeatureExtractionOptions()
     options.num_threads = settings.threads
     options.sift.max_num_features = settings.max_features
-    pycolmap.extract_features(database, folder, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=reader, extraction_options=options, device=pycolmap.Device.cpu,
-                              cancellation_token=token)
+    cancellable(lambda: pycolmap.extract_features(
+        database, folder, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+        extraction_options=options, device=pycolmap.Device.cpu), cancelled, "feature extraction")
 
 
 def match(database: str, positions: dict[str, NDArray[np.float64]], settings: FeatureSettings,
-          token: pycolmap.CancellationToken) -> str:
+          cancelled: CancelCheck | None = None) -> str:
     """Match the database's photos: exhaustively, or each with its ``settings.neighbours`` nearest by
     ``positions`` (written as pose priors); returns which."""
     options = pycolmap.FeatureMatchingOptions()
@@ -216,13 +243,13 @@ def match(database: str, positions: dict[str, NDArray[np.float64]], settings: Fe
     finally:
         db.close()
     if not spatial:
-        pycolmap.match_exhaustive(database, matching_options=options, device=pycolmap.Device.cpu,
-                                  cancellation_token=token)
+        cancellable(lambda: pycolmap.match_exhaustive(database, matching_options=options, device=pycolmap.Device.cpu),
+                    cancelled, "matching")
         return "exhaustive"
     pairing = pycolmap.SpatialPairingOptions(max_num_neighbors=settings.neighbours, max_distance=1e12,
                                              ignore_z=True, num_threads=settings.threads)
-    pycolmap.match_spatial(database, matching_options=options, pairing_options=pairing,
-                           device=pycolmap.Device.cpu, cancellation_token=token)
+    cancellable(lambda: pycolmap.match_spatial(database, matching_options=options, pairing_options=pairing,
+                                               device=pycolmap.Device.cpu), cancelled, "matching")
     return "spatial"
 
 
@@ -261,15 +288,13 @@ def triangulate_known(block: Block, photos: str, work: str, settings: FeatureSet
                                             params=cam.params.tolist(), camera_id=cid), use_camera_id=True)
     finally:
         db.close()
-    with pycolmap_quiet(), cancel_token(cancelled) as token:
+    with pycolmap_quiet():
         say(0, 3, f"SIFT features of {len(block.images)} photos")
         for cid in sorted(named.cameras):
             names = [im.name for im in named.images if im.camera_id == cid]
-            extract(database, root, names, None, settings, token, camera_id=cid)
-        check_cancel(cancelled, "feature extraction")
+            extract(database, root, names, None, settings, cancelled, camera_id=cid)
         say(1, 3, "matching")
-        match(database, {im.name: im.pose.centre for im in named.images}, settings, token)
-        check_cancel(cancelled, "matching")
+        match(database, {im.name: im.pose.centre for im in named.images}, settings, cancelled)
         say(2, 3, "triangulation with the poses held")
         db = pycolmap.Database.open(database)
         try:
@@ -285,9 +310,8 @@ def triangulate_known(block: Block, photos: str, work: str, settings: FeatureSet
         tri = opts.triangulation
         tri.merge_max_reproj_error = tri.complete_max_reproj_error = max_error_px
         opts.mapper.filter_max_reproj_error = max_error_px
-        rec = pycolmap.triangulate_points(rec, database, root, os.path.join(work, "triangulated"),
-                                          clear_points=True, options=opts, refine_intrinsics=False,
-                                          cancellation_token=token)
-        check_cancel(cancelled, "triangulation")
+        rec = cancellable(lambda: pycolmap.triangulate_points(
+            rec, database, root, os.path.join(work, "triangulated"), clear_points=True, options=opts,
+            refine_intrinsics=False), cancelled, "triangulation")
     say(3, 3, f"{rec.num_points3D()} tie points")
     return rec, tracks_from_reconstruction(rec, named, sigma=sigma), named

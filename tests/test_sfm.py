@@ -247,3 +247,15 @@ def test_stray_photos_and_a_second_model_are_reported(run_cli, survey, tmp_path)
     assert "broke into 2 models" in err and "kept the largest (8 of 12 photos)" in err
     assert "elsewhere/IMG_0001.png" in out and "not reg." in out
     assert len(pycolmap.Reconstruction(str(tmp_path / "m")).images) == 8
+
+
+def test_cancelling_stops_at_the_end_of_a_stage(survey, tmp_path):
+    from bathywarp.core.adjust import read_positions
+    from bathywarp.core.errors import Cancelled
+    from bathywarp.core.sfm import run_sfm
+
+    seen = []
+    with pytest.raises(Cancelled, match="during the feature extraction"):
+        run_sfm(survey["dry"], read_positions(survey["positions"]), str(tmp_path), cancelled=lambda: True,
+                progress=lambda done, total, msg: seen.append(msg))
+    assert seen == ["SIFT features of 8 photos"]
