@@ -116,8 +116,9 @@ def _rms(block: Block, obs, pts: NDArray[np.float64] | None, water_level: float 
 
 
 def update_reconstruction(rec: pycolmap.Reconstruction, result: ReorientResult, tracks: Tracks) -> None:
-    """Put the adjusted poses and tie points into ``rec`` (in the block's local frame); points the
-    adjustment left out are deleted."""
+    """Put the adjusted poses, cameras and tie points into ``rec`` (in the block's local frame); points the
+    adjustment left out are deleted. Seabed points sit at their refracted (true) positions, so their
+    straight reprojection does not fit; their stored COLMAP errors are the SfM's, left as they were."""
     by_name = {im.name: im for im in result.block.images}
     for im in rec.images.values():
         if im.has_pose and im.name in by_name:
