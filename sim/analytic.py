@@ -51,13 +51,19 @@ def render_photo(camera: Camera, pose: Pose, terrain: RaycastGrid, surface: Wate
         gu, gv = np.meshgrid(u, v)
         d = backproject(camera, pose, np.column_stack([gu.ravel(), gv.ravel()]))
         o = np.broadcast_to(pose.centre, d.shape)
-        if surface is not None:
-            t, s = surface.intersect(o, d)
-            d = np.where(np.isfinite(t)[:, None], surface.refract(d, ior), d)
-            o = np.where(np.isfinite(t)[:, None], s, o)
         hits = terrain.intersect(o, d)
-        p = hits.points
-        ok = hits.hit
+        p, ok = hits.points, hits.hit
+        if surface is not None:
+            # Rays that meet the ground under the water are refracted at the surface and cast again;
+            # those that meet land above it keep their straight hit.
+            wet = ~ok | (surface.signed_height(np.where(ok[:, None], p, 0.0)) < 0.0)
+            t, s = surface.intersect(o[wet], d[wet])
+            crossed = np.isfinite(t)
+            again = terrain.intersect(s[crossed], surface.refract(d[wet][crossed], ior))
+            idx = np.flatnonzero(wet)[crossed]
+            p = p.copy()
+            ok = ok & ~wet
+            p[idx], ok[idx] = again.points, again.hit
         val = np.zeros(len(p), np.uint8)
         val[ok] = texture(p[ok, 0], p[ok, 1], gsd, seed)
         out[r0:r0 + len(v)] = val.reshape(len(v), camera.width)
