@@ -191,6 +191,14 @@ def add_correct(sub: argparse._SubParsersAction) -> None:
                    help="who builds each iteration's DSM (default embedded)")
     p.add_argument("--resume-with", metavar="DSM", help="the external DSM of the iteration the run waits for")
     p.add_argument("--reference", metavar="FILE", help="a true surface to report each iteration's accuracy against")
+    p.add_argument("--reorient", choices=("none", "ba"), default="none",
+                   help="ba: first re-orient the photos through the water (the refraction-aware bundle "
+                        "adjustment of 'bathywarp reorient', on the model's tie points or on SIFT tie points "
+                        "triangulated with the poses held), kept in OUT/reorient/ for resumes; for poses from "
+                        "plain SfM over the wet photos (default none: the poses are used as given)")
+    p.add_argument("--positions", metavar="CSV",
+                   help="with --reorient ba: camera positions name,x,y,z[,sigma] as the datum (default: the "
+                        "given camera centres)")
     p.add_argument("--keep-going", action="store_true",
                    help="run every iteration even when the loop diverges (the submerged change grows twice in a "
                         "row, or the DSM loses half its cells); by default it stops and keeps the best iteration")
@@ -213,7 +221,9 @@ def _run_correct(args: argparse.Namespace) -> dict:
     block = block_from(args)
     validate(block, settings, {"--dsm": args.dsm, "--resume-with": args.resume_with, "--reference": args.reference},
              args.max_pixels, args.max_cells)
-    check_out(args, block, args.out)
+    check_out(args, block, args.out, **{"--positions": args.positions})
+    if args.reorient == "ba":
+        block = _reoriented(args, block, settings)
     reference, provisional, resume_with = (load_dsm_for(p, args, block.origin) if p else None
                                            for p in (args.reference, args.dsm, args.resume_with))
     rep = run_correction(block, args.out, settings, provisional_dsm=provisional, resume_with=resume_with,
@@ -227,6 +237,26 @@ def _run_correct(args: argparse.Namespace) -> dict:
     for note in rep.get("notes", []):
         print(f"{PROG} correct: note: {note}", file=sys.stderr)
     return rep
+
+
+def _reoriented(args: argparse.Namespace, block, settings):
+    """The block re-oriented through the water into OUT/reorient (read back on a rerun)."""
+    from ..core.adjust import read_positions
+    from ..core.progress import ProgressBar
+    from ..core.reorient import reoriented_block
+    from ..core.runfolder import RunFolder
+    from ..core.runlock import FolderLock
+
+    table = read_positions(args.positions) if args.positions else None
+    with FolderLock(args.out):
+        block, summary = reoriented_block(block, args.images, RunFolder(args.out).reoriented, settings.water_level,
+                                          settings.ior, table, progress=None if args.json else ProgressBar("reorient"))
+    if summary is not None and not args.json:
+        print(f"re-oriented through the water ({summary['tie_points_from']}): {summary['tie_points']} tie points, "
+              f"{summary['seabed_points']} on the seabed; largest change {summary['rotation_change_max_deg']:.4f} deg, "
+              f"{summary['centre_change_max_m']:.4f} m; RMS {summary['rms_refracted_before_px']:.3f} -> "
+              f"{summary['rms_after_px']:.3f} px")
+    return block
 
 
 def format_report(rep: dict) -> str:

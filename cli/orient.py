@@ -215,12 +215,9 @@ def _run_sfm(args: argparse.Namespace) -> dict:
 
 
 def _run_reorient(args: argparse.Namespace) -> dict:
-    import pycolmap
-
-    from ..core.adjust import position_priors, read_positions
+    from ..core.adjust import read_positions
     from ..core.progress import ProgressBar
-    from ..core.reorient import check_water, reorient, update_reconstruction, write_model
-    from ..core.tracks import tracks_from_reconstruction, triangulate_known
+    from ..core.reorient import check_water, reorient_model
 
     n = ior_from(args)
     block = block_from(args)
@@ -228,21 +225,11 @@ def _run_reorient(args: argparse.Namespace) -> dict:
     check_out(args, block, args.out, **{"--positions": args.positions})
     table = read_positions(args.positions) if args.positions else None
     settings = _adjust_settings(args, False)
-    rec = pycolmap.Reconstruction(block.source) if os.path.isdir(block.source or "") else None
-    if rec is not None and rec.num_points3D():
-        tracks = tracks_from_reconstruction(rec, block, sigma=args.pixel_sigma)
-        how = "the model's tie points"
-    else:
-        with _Work(args.out) as work:
-            rec, tracks, block = triangulate_known(block, args.images, work, _features(args), args.pixel_sigma,
-                                                   progress=None if args.json else ProgressBar("tie points"))
-        how = "SIFT tie points triangulated with the poses held"
-    pos, sig = position_priors(block, table, args.position_sigma) if table else (None, args.position_sigma)
-    ro = reorient(block, tracks, args.water_level, n, pos, sig, settings)
-    update_reconstruction(rec, ro, tracks)
-    write_model(rec, args.out, block.origin, block.crs)
+    ro, how = reorient_model(block, args.images, args.out, args.water_level, n, table, args.position_sigma, settings,
+                             _features(args), args.pixel_sigma,
+                             progress=None if args.json else ProgressBar("tie points"))
     if not args.json:
-        print(f"{len(tracks)} tie points ({how})")
+        print(f"{ro.summary['tie_points']} tie points ({how})")
         print(_table(None, ro.summary))
         print(f"written to {args.out}")
     for note in block.notes:

@@ -20,14 +20,14 @@ import numpy as np
 import pycolmap
 from numpy.typing import ArrayLike, NDArray
 
-from .adjust import DEFAULT_POSITION_SIGMA, AdjustResult, AdjustSettings, adjust, rotation_error_deg
+from .adjust import DEFAULT_POSITION_SIGMA, AdjustResult, AdjustSettings, adjust, position_priors, rotation_error_deg
 from .atomic import umask, write_json
 from .block import Block
 from .camera import project
 from .errors import InputError, SettingsError
 from .io_colmap import GEOREF_FILE
-from .progress import Progress, no_progress
-from .tracks import Tracks
+from .progress import CancelCheck, Progress, no_progress
+from .tracks import FeatureSettings, Tracks, tracks_from_reconstruction, triangulate_known
 from .twomedia import project_two_media
 
 #: Fewer tie points below the water than this (and than this share of them) are strays, not a seabed.
@@ -165,3 +165,60 @@ def write_model(rec: pycolmap.Reconstruction, path: str | os.PathLike[str], orig
     finally:
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+
+
+def reorient_model(block: Block, photos: str, out: str, water_level: float, ior: float,
+                   positions: dict | None = None, position_sigma: float = DEFAULT_POSITION_SIGMA,
+                   settings: AdjustSettings = REORIENT_SETTINGS, features: FeatureSettings = FeatureSettings(),
+                   pixel_sigma: float = 1.0, progress: Progress | None = None,
+                   cancelled: CancelCheck | None = None) -> tuple[ReorientResult, str]:
+    """Re-orient ``block`` (photos attached) and write the result as the COLMAP model ``out``.
+
+    The tracks come from the block's own COLMAP model when it has tie points, otherwise
+    from SIFT tie points triangulated with the poses held (scratch files beside ``out``,
+    removed afterwards). ``positions``: a table of :func:`.adjust.read_positions` (names relative to
+    ``photos``), matched once the images carry their photo names. Returns the result and how
+    the tie points were found. The one implementation behind ``bathywarp reorient``
+    and ``bathywarp correct --reorient ba``.
+    """
+    check_water(block.centres, block.names, water_level)
+    rec = pycolmap.Reconstruction(block.source) if os.path.isdir(block.source or "") else None
+    if rec is not None and rec.num_points3D():
+        tracks = tracks_from_reconstruction(rec, block, sigma=pixel_sigma)
+        how = "the model's tie points"
+    else:
+        parent = os.path.dirname(os.path.abspath(out))
+        os.makedirs(parent, exist_ok=True)
+        work = tempfile.mkdtemp(prefix=".tmp-orient-", dir=parent)
+        try:
+            rec, tracks, block = triangulate_known(block, photos, work, features, pixel_sigma, progress=progress,
+                                                   cancelled=cancelled)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        how = "SIFT tie points triangulated with the poses held"
+    pos, sig = position_priors(block, positions, position_sigma) if positions else (None, position_sigma)
+    result = reorient(block, tracks, water_level, ior, pos, sig, settings, progress=progress)
+    update_reconstruction(rec, result, tracks)
+    write_model(rec, out, block.origin, block.crs)
+    return result, how
+
+
+def reoriented_block(block: Block, photos: str, model: str, water_level: float, ior: float,
+                     positions: dict | None = None, progress: Progress | None = None,
+                     cancelled: CancelCheck | None = None) -> tuple[Block, dict | None]:
+    """The block re-oriented through the water, kept as the COLMAP model ``model`` for resumes.
+
+    For ``correct --reorient ba``: the first run adjusts and writes ``model``; a rerun
+    reads it back, so the loop resumes on exactly the same poses. Returns the block
+    (photos attached) and the adjustment's summary (None when read back).
+    """
+    from .io_colmap import is_colmap_model
+    from .loaders import load_cameras
+
+    summary = None
+    if not is_colmap_model(model):
+        result, how = reorient_model(block, photos, model, water_level, ior, positions, progress=progress,
+                                     cancelled=cancelled)
+        summary = {**result.summary, "tie_points_from": how}
+        write_json(os.path.join(model, "reorient.json"), summary)
+    return load_cameras(model, photos), summary

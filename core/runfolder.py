@@ -13,6 +13,7 @@
     OUT/iter_kk/stats.json       written last: the iteration is finished when it exists
     OUT/iter_kk/waiting.json     the run waits for an external DSM of this iteration
     OUT/iter_kk/README.txt, colmap/, cameras.xml   the photos' cameras for external software
+    OUT/reorient/                the poses re-oriented through the water (correct --reorient ba)
 
 Every reader and writer of run folders (the loop, compare, export, the evaluation
 report, the add-on, bench and examples) goes through :class:`RunFolder`.
@@ -43,6 +44,11 @@ class RunFolder:
     @property
     def report_json(self) -> str:
         return os.path.join(self.root, "report.json")
+
+    @property
+    def reoriented(self) -> str:
+        """The COLMAP model of the poses re-oriented through the water (``correct --reorient ba``)."""
+        return os.path.join(self.root, "reorient")
 
     def lock(self) -> FolderLock:
         return FolderLock(self.root)

@@ -1,0 +1,84 @@
+"""``correct --reorient ba``: the loop on plain-SfM poses, repaired through the water first.
+
+Analytic photos (:mod:`bathywarp.sim.analytic`, 2 strips x 4 photos of 480x360 over the
+beach, the core's own refraction), plain SfM with the true calibration held (``sfm``
+without water), then the snell loop on those poses as they are and re-oriented. This
+checks the plumbing and the direction of the effect; Cycles blocks are the accuracy
+oracle (bench).
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from bathywarp.core.adjust import pose_errors
+from bathywarp.core.io_colmap import read_colmap
+from bathywarp.core.io_geotiff import write_geotiff
+from bathywarp.core.surface import WaterSurface
+from bathywarp.sim.analytic import render_block
+from bathywarp.sim.scene import FlightPlan, make_survey
+
+N = 1.34
+PLAN = FlightPlan(height=60.0, overlap=80.0, sidelap=60.0, strips=2, photos_per_strip=4, width=480, height_px=360,
+                  attitude_sigma_deg=0.5, seed=3)
+
+
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory):
+    """wet/ photos, truth.tif, positions.csv (2 cm noise), cameras.txt, and the plain SfM model."""
+    from bathywarp.cli import main
+
+    root = tmp_path_factory.mktemp("reorient")
+    sv = make_survey(PLAN, N)
+    truth = sv.terrain.raster(sv.extent, PLAN.gsd)
+    write_geotiff(truth, str(root / "truth.tif"))
+    render_block(sv.block, truth, str(root / "wet"), PLAN.gsd, WaterSurface.horizontal(0.0), N)
+    rng = np.random.default_rng(5)
+    with open(root / "positions.csv", "w", encoding="utf-8") as fh:
+        fh.write("name,x,y,z\n")
+        for im in sv.block.images:
+            fh.write(im.name + "," + ",".join(f"{v:.4f}" for v in im.pose.centre + rng.normal(0.0, 0.02, 3)) + "\n")
+    cam = PLAN.camera()
+    (root / "cameras.txt").write_text(f"1 {cam.model} {cam.width} {cam.height} "
+                                      + " ".join(repr(float(v)) for v in cam.params) + "\n")
+    assert main(["sfm", "--images", str(root / "wet"), "--positions", str(root / "positions.csv"),
+                 "--calibration", str(root / "cameras.txt"), "--out", str(root / "plain"), "--json"]) == 0
+    return root, {im.name: im.pose for im in sv.block.images}
+
+
+def _correct(run_cli, root, out, *more):
+    code, stdout, err = run_cli("correct", "--images", str(root / "wet"), "--cameras", str(root / "plain"),
+                                "--water-level", "0", "--ior", str(N), "--mode", "snell", "--iterations", "2",
+                                "--tolerance", "0", "--z-range", "-6.5", "3.5", "--reference", str(root / "truth.tif"),
+                                "--out", str(out), "--json", *more)
+    assert code == 0, err
+    rep = json.loads(stdout.strip().splitlines()[-1])
+    return rep, rep["iterations"][-1]["accuracy"]["seabed"]
+
+
+def test_reorient_ba_repairs_the_poses_before_the_loop(plain, tmp_path, run_cli, capsys):
+    root, truth = plain
+    as_given, acc_given = _correct(run_cli, root, tmp_path / "given")
+    ba, acc_ba = _correct(run_cli, root, tmp_path / "ba", "--reorient", "ba", "--positions", str(root / "positions.csv"))
+    model = os.path.join(tmp_path, "ba", "reorient")
+    before = pose_errors([im.pose for im in read_colmap(str(root / "plain")).images],
+                         [truth[im.name] for im in read_colmap(str(root / "plain")).images])
+    after = pose_errors([im.pose for im in read_colmap(model).images], [truth[im.name] for im in read_colmap(model).images])
+    with capsys.disabled():
+        print(f"poses: plain {before['rotation_rms_deg']:.4f} deg / {before['centre_rms_m']:.4f} m, re-oriented "
+              f"{after['rotation_rms_deg']:.4f} deg / {after['centre_rms_m']:.4f} m; seabed after the loop: plain "
+              f"{acc_given['rmse_gsd']:.2f} GSD (ME {acc_given['me']:+.3f} m), re-oriented {acc_ba['rmse_gsd']:.2f} "
+              f"GSD (ME {acc_ba['me']:+.3f} m)")
+    assert after["rotation_rms_deg"] < before["rotation_rms_deg"] / 3
+    assert acc_ba["rmse"] < acc_given["rmse"]
+    assert os.path.isfile(os.path.join(model, "reorient.json"))
+    again, acc_again = _correct(run_cli, root, tmp_path / "ba", "--reorient", "ba", "--positions",
+                                str(root / "positions.csv"))
+    assert acc_again == acc_ba                                   # the rerun reads the kept model: same poses, resumed
+    code, _, err = run_cli("correct", "--images", str(root / "wet"), "--cameras", str(root / "plain"), "--water-level",
+                           "0", "--ior", str(N), "--mode", "snell", "--iterations", "2", "--tolerance", "0",
+                           "--z-range", "-6.5", "3.5", "--out", str(tmp_path / "ba"))
+    assert code == 2 and "other settings" in err                 # the same folder without --reorient is refused
