@@ -16,14 +16,21 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
             --max-depth below it, with mounds and a ripple) under a water plane with a
             Refraction BSDF (IOR n, roughness 0), photographed by a nadir lawnmower
             flight (strips along +y, alternating, small random attitude noise).
+            Flights that make orientation hard: --cross-strip adds one strip flown
+            along +x across the others through the block's centre; --shore-x X moves
+            the shore line to x = X (block frame, land at x < X), e.g. far to -x so
+            that whole strips lie over water.
             The photos are ground truth through real refraction: use them to test a
             correction, and --dry (or --also-dry) for the same photos without water.
 
             Writes OUT/photos/, OUT/photos_dry/ (--also-dry), OUT/colmap/ (true cameras,
             COLMAP binary), OUT/cameras.xml (Metashape), OUT/truth_dsm.tif (the true
-            surface), OUT/checkpoints.csv (id,x,y,z on seabed and land) and
-            OUT/survey.json (water level, n, GSD, every setting). Rerunning the same
-            command renders only missing photos. Needs bpy: run it with Blender
+            surface), OUT/checkpoints.csv (id,x,y,z on seabed and land),
+            OUT/positions.csv (name,x,y,z: the true camera centres plus Gaussian noise of
+            --position-noise m, for sfm --positions), OUT/calibration/cameras.txt (the
+            true camera, COLMAP text, for sfm --calibration) and OUT/survey.json (water
+            level, n, GSD, every setting). Rerunning the same command renders only
+            missing photos. Needs bpy: run it with Blender
             (blender --command bathywarp simulate ...) or with the bpy module."""),
         epilog=wrap("""
             examples:
@@ -39,7 +46,12 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--photos-per-strip", type=int, default=6, metavar="N", help="photos per strip (default 6)")
     g.add_argument("--attitude-noise", type=float, default=1.0, metavar="DEG",
                    help="std. dev. of random roll/pitch/yaw, degrees (default 1)")
-    g.add_argument("--seed", type=int, default=1, metavar="S", help="random seed for terrain, attitude, texture")
+    g.add_argument("--seed", type=int, default=1, metavar="S",
+                   help="random seed for terrain, attitude, texture, position noise")
+    g.add_argument("--cross-strip", action="store_true",
+                   help="fly one more strip along +x, across the others, through the block's centre")
+    g.add_argument("--position-noise", type=float, default=0.02, metavar="M",
+                   help="std. dev. of the Gaussian noise on OUT/positions.csv, metres (default 0.02)")
     g = p.add_argument_group("camera")
     g.add_argument("--focal-mm", type=float, default=8.8, metavar="F", help="focal length, mm (default 8.8)")
     g.add_argument("--sensor-mm", type=float, default=13.2, metavar="W", help="sensor width, mm (default 13.2)")
@@ -50,6 +62,9 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--water-level", type=float, default=0.0, metavar="Z", help="water surface height (default 0)")
     g.add_argument("--land-height", type=float, default=3.0, metavar="M", help="highest land above the water (default 3)")
     g.add_argument("--max-depth", type=float, default=6.0, metavar="M", help="deepest seabed below the water (default 6)")
+    g.add_argument("--shore-x", type=float, default=None, metavar="X",
+                   help="x of the shore line in the block frame, land at x < X (default: 15-90%% of the "
+                        "footprints' x extent is the slope, its shore where the slope meets the water)")
     g.add_argument("--checkpoints", type=int, default=40, metavar="N", help="number of check points (default 40)")
     g.add_argument("--dry", action="store_true", help="render without water into OUT/photos")
     g.add_argument("--also-dry", action="store_true", help="also render the same photos without water into OUT/photos_dry")
@@ -82,14 +97,14 @@ def _run_simulate(args: argparse.Namespace) -> dict:
     plan = FlightPlan(height=args.height, overlap=args.overlap, sidelap=args.sidelap, strips=args.strips,
                       photos_per_strip=args.photos_per_strip, focal_mm=args.focal_mm, sensor_mm=args.sensor_mm,
                       width=w, height_px=h, water_level=args.water_level, attitude_sigma_deg=args.attitude_noise,
-                      seed=args.seed, distortion=dist)
+                      seed=args.seed, distortion=dist, cross_strip=args.cross_strip)
     settings = cycles.RenderSettings(samples=args.samples, threads=args.threads, jpeg_quality=args.jpeg)
     from ..core.progress import ProgressBar
 
     bar = None if args.json else ProgressBar("render")
     res = sim.simulate(args.out, plan, ior_from(args), dry=args.dry, also_dry=args.also_dry,
                        land_height=args.land_height, max_depth=args.max_depth, checkpoints=args.checkpoints,
-                       settings=settings, progress=bar)
+                       settings=settings, progress=bar, position_noise=args.position_noise, shore_x=args.shore_x)
     if not args.json:
         print(f"{res['photos']} photos per folder ({', '.join(res['folders'])}), GSD {res['gsd']:.3f} m, "
               f"water at {res['water_level']:g}, n = {res['ior']:.4f}; written to {args.out}")

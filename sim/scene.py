@@ -8,7 +8,9 @@ Terrain: a beach sloping from land above the water to several metres deep,
 smoothstep-shaped across x (shore parallel to y), with Gaussian mounds and
 hollows and a gentle ripple, all in the block's local frame (water at ``water_level``).
 Flight: strips along y (the photos' short side along track, as in Skarlatos & Agrafiotis (2018), Fig. 4),
-alternating direction, nadir cameras with small random attitude noise.
+alternating direction, nadir cameras with small random attitude noise; optionally one cross strip
+along +x through the block's centre (``FlightPlan.cross_strip``). ``make_terrain``'s ``shore_x`` moves
+the shore line so that strips can lie wholly over water.
 """
 from __future__ import annotations
 
@@ -41,6 +43,7 @@ class FlightPlan:
     attitude_sigma_deg: float = 1.0
     seed: int = 1
     distortion: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # k1, k2, p1, p2 (OpenCV)
+    cross_strip: bool = False   # one more strip flown along +x, across the others, through the centre
 
     def __post_init__(self) -> None:
         for name in ("overlap", "sidelap"):
@@ -81,6 +84,16 @@ class FlightPlan:
         """Distance between strips (m)."""
         return (1.0 - self.sidelap) * self.width * self.gsd
 
+    def cross_photos(self) -> int:
+        """Photos on the cross strip (0 without one): exposures ``base()`` apart spanning all strips."""
+        if not self.cross_strip:
+            return 0
+        return max(2, int(np.ceil((self.strips - 1) * self.spacing() / self.base() - 1e-9)) + 1)
+
+
+#: FlightPlan fields added after blocks were rendered, with the values those blocks were made with.
+PLAN_FIELDS_SINCE: dict[str, object] = {"cross_strip": False}
+
 
 def _rotation(heading_deg: float, roll: float, pitch: float, yaw: float) -> NDArray[np.float64]:
     """World-from-camera rotation of a nadir camera flying along ``heading`` (deg from +y towards +x)."""
@@ -99,7 +112,11 @@ def _rotation(heading_deg: float, roll: float, pitch: float, yaw: float) -> NDAr
 
 
 def flight_block(plan: FlightPlan) -> Block:
-    """The block's cameras and poses, centred on (0, 0); names IMG_0001.png, ... in flight order."""
+    """The block's cameras and poses, centred on (0, 0); names IMG_0001.png, ... in flight order.
+
+    The cross strip (``plan.cross_strip``) comes last: ``plan.cross_photos()`` photos along +x at y = 0,
+    centred on x = 0, heading 90 degrees.
+    """
     rng = np.random.default_rng(plan.seed)
     base, spacing = plan.base(), plan.spacing()
     z = plan.water_level + plan.height
@@ -116,6 +133,14 @@ def flight_block(plan: FlightPlan) -> Block:
             jitter = rng.normal(0.0, 0.02 * base, 3) if plan.attitude_sigma_deg > 0 else np.zeros(3)
             pose = Pose(_rotation(heading, *noise), np.array([x, y, z]) + jitter * np.array([1, 1, 0.5]))
             images.append(BlockImage(f"IMG_{k:04d}.png", 1, pose))
+    n_cross = plan.cross_photos()
+    for p in range(n_cross):
+        k += 1
+        x = (p - (n_cross - 1) / 2.0) * base
+        noise = rng.normal(0.0, plan.attitude_sigma_deg, 3) if plan.attitude_sigma_deg > 0 else np.zeros(3)
+        jitter = rng.normal(0.0, 0.02 * base, 3) if plan.attitude_sigma_deg > 0 else np.zeros(3)
+        pose = Pose(_rotation(90.0, *noise), np.array([x, 0.0, z]) + jitter * np.array([1, 1, 0.5]))
+        images.append(BlockImage(f"IMG_{k:04d}.png", 1, pose))
     return Block({1: plan.camera()}, images, source="simulated")
 
 
@@ -155,14 +180,26 @@ class Terrain:
         return r.with_data(self.height(gx, gy))
 
 
-def make_terrain(plan: FlightPlan, block: Block, land_height: float = 3.0, max_depth: float = 6.0) -> Terrain:
-    """A beach across the surveyed area: land on the -x side, deepening towards +x, with bumps."""
+def make_terrain(plan: FlightPlan, block: Block, land_height: float = 3.0, max_depth: float = 6.0,
+                 shore_x: float | None = None) -> Terrain:
+    """A beach across the surveyed area: land on the -x side, deepening towards +x, with bumps.
+
+    The slope runs from 15 % to 90 % of the footprints' x extent. With ``shore_x`` the same slope is
+    moved along x so that its smooth profile (bumps and ripple aside) meets the water at x = ``shore_x``
+    (block frame): land for x < shore_x, water beyond. A shore_x far to -x puts whole strips over water.
+    """
     if max_depth <= 0 or land_height <= 0:
         raise SettingsError("land height and maximum depth must be positive")
+    if shore_x is not None and not np.isfinite(shore_x):
+        raise SettingsError(f"shore x {shore_x} must be a finite number")
     rng = np.random.default_rng(plan.seed + 1000)
     xmin, xmax, ymin, ymax = footprint_extent(block, plan.water_level - max_depth / 2, margin=0.0)
     wx, wy = xmax - xmin, ymax - ymin
     x_land, x_deep = xmin + 0.15 * wx, xmax - 0.1 * wx
+    if shore_x is not None:
+        # smoothstep(s0) = land / (land + depth): the shore's fraction of the way down the slope
+        s0 = 0.5 - np.sin(np.arcsin(1.0 - 2.0 * land_height / (land_height + max_depth)) / 3.0)
+        x_land, x_deep = shore_x - s0 * (x_deep - x_land), shore_x + (1.0 - s0) * (x_deep - x_land)
     bumps = []
     for _ in range(12):
         bx, by = rng.uniform(xmin, xmax), rng.uniform(ymin, ymax)
@@ -214,9 +251,10 @@ class Survey:
                 "extent": list(self.extent), "gsd": self.plan.gsd, "water_level": self.plan.water_level}
 
 
-def make_survey(plan: FlightPlan, ior: float, land_height: float = 3.0, max_depth: float = 6.0) -> Survey:
+def make_survey(plan: FlightPlan, ior: float, land_height: float = 3.0, max_depth: float = 6.0,
+                shore_x: float | None = None) -> Survey:
     n = check_ior(ior)
     block = flight_block(plan)
-    terrain = make_terrain(plan, block, land_height, max_depth)
+    terrain = make_terrain(plan, block, land_height, max_depth, shore_x)
     extent = footprint_extent(block, plan.water_level - max_depth - land_height, margin=0.15)
     return Survey(plan, terrain, block, n, extent)

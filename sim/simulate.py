@@ -8,6 +8,8 @@ Writes into OUT::
     cameras.xml        the same, Metashape camera XML
     truth_dsm.tif      the true surface (seabed and beach), GeoTIFF, cells of about one GSD
     checkpoints.csv    check points on the seabed (sea_NNN) and the land (land_NNN): id,x,y,z
+    positions.csv      name,x,y,z: the true camera centres plus Gaussian noise (position_noise m, seeded)
+    calibration/cameras.txt   the true camera, COLMAP text (for ``sfm --calibration``)
     survey.json        water level, refractive index, GSD, flight, terrain, render settings
 
 Rerunning the same command renders only the photos that are missing.
@@ -16,9 +18,13 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
+import tempfile
 from dataclasses import asdict
 
-from ..core.atomic import read_json, write_json
+import numpy as np
+
+from ..core.atomic import atomic_path, read_json, write_json
 from ..core.block import Block, BlockImage
 from ..core.checkpoints import write_checkpoints
 from ..core.errors import SettingsError
@@ -26,22 +32,61 @@ from ..core.io_colmap import write_colmap
 from ..core.io_geotiff import write_geotiff
 from ..core.io_metashape import write_metashape_xml
 from ..core.progress import Progress, CancelCheck, check_cancel
-from .scene import FlightPlan, check_points, make_survey
+from .scene import PLAN_FIELDS_SINCE, FlightPlan, check_points, make_survey
 from .cycles import RenderSettings, render_survey
+
+DEFAULT_POSITION_NOISE = 0.02
+#: settings added to survey.json after blocks were rendered, with the values those blocks correspond to
+_SETTINGS_SINCE: dict[str, object] = {"position_noise": DEFAULT_POSITION_NOISE, "shore_x": None}
+
+
+def _same_settings(old: dict, desc: dict) -> bool:
+    """Whether an earlier survey.json describes the block ``desc`` describes (later settings at their
+    old values where the earlier file lacks them)."""
+    old = {**_SETTINGS_SINCE, **old}
+    if isinstance(old.get("plan"), dict):
+        old["plan"] = {**PLAN_FIELDS_SINCE, **old["plan"]}
+    return {k: old.get(k) for k in desc} == json.loads(json.dumps(desc))
+
+
+def write_positions(path: str, block: Block, noise: float, seed: int) -> None:
+    """``name,x,y,z``: the block's camera centres (its frame) plus N(0, noise) per coordinate."""
+    rng = np.random.default_rng(seed + 3000)
+    centres = np.array([im.pose.centre for im in block.images]) + block.origin
+    if noise > 0:
+        centres = centres + rng.normal(0.0, noise, centres.shape)
+    with atomic_path(path, ".csv") as tmp, open(tmp, "w", encoding="utf-8", newline="") as fh:
+        fh.write("name,x,y,z\n")
+        for im, c in zip(block.images, centres):
+            fh.write(f"{im.name},{c[0]:.6f},{c[1]:.6f},{c[2]:.6f}\n")
+
+
+def write_calibration(path: str, block: Block) -> None:
+    """The block's camera(s) as a COLMAP ``cameras.txt`` at ``path``."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".calib-", dir=folder) as tmp:
+        write_colmap(block, os.path.join(tmp, "model"), binary=False)
+        with atomic_path(path, ".txt") as out:
+            shutil.copyfile(os.path.join(tmp, "model", "cameras.txt"), out)
 
 
 def simulate(out: str, plan: FlightPlan, ior: float, dry: bool = False, also_dry: bool = False,
              land_height: float = 3.0, max_depth: float = 6.0, checkpoints: int = 40,
              settings: RenderSettings = RenderSettings(), progress: Progress | None = None,
-             cancelled: CancelCheck | None = None) -> dict:
-    survey = make_survey(plan, ior, land_height, max_depth)
+             cancelled: CancelCheck | None = None, position_noise: float = DEFAULT_POSITION_NOISE,
+             shore_x: float | None = None) -> dict:
+    if not (np.isfinite(position_noise) and position_noise >= 0):
+        raise SettingsError(f"position noise {position_noise} must be a number of metres, 0 or more")
+    survey = make_survey(plan, ior, land_height, max_depth, shore_x)
     desc = survey.describe()
     desc["render"] = asdict(settings)
     desc["photos_have_water"] = not dry
+    desc["position_noise"] = position_noise
+    desc["shore_x"] = shore_x
     meta_path = os.path.join(out, "survey.json")
     if os.path.isfile(meta_path):
-        old = read_json(meta_path)
-        if {k: old.get(k) for k in desc} != json.loads(json.dumps(desc)):
+        if not _same_settings(read_json(meta_path), desc):
             raise SettingsError(f"{out} holds a different simulated block (survey.json differs): "
                                 "choose another folder or delete it")
     os.makedirs(out, exist_ok=True)
@@ -54,6 +99,8 @@ def simulate(out: str, plan: FlightPlan, ior: float, dry: bool = False, also_dry
     truth = survey.terrain.raster(survey.extent, plan.gsd)
     write_geotiff(truth, os.path.join(out, "truth_dsm.tif"))
     write_checkpoints(os.path.join(out, "checkpoints.csv"), check_points(survey.terrain, block, checkpoints, plan.seed))
+    write_positions(os.path.join(out, "positions.csv"), block, position_noise, plan.seed)
+    write_calibration(os.path.join(out, "calibration", "cameras.txt"), block)
     write_json(meta_path, desc, sort_keys=False)
     jobs = [("photos", not dry)] + ([("photos_dry", False)] if also_dry and not dry else [])
     total = len(block.images) * len(jobs)

@@ -12,6 +12,8 @@ from bathywarp.core.checkpoints import read_checkpoints
 from bathywarp.sim.imagecompare import patch_offsets
 from bathywarp.core.io_geotiff import read_geotiff
 from bathywarp.core.loaders import load_cameras
+from bathywarp.core.observations import read_positions
+from bathywarp.core.sfm import load_calibration
 
 
 def test_outputs_and_readback(sim_block):
@@ -35,6 +37,21 @@ def test_outputs_and_readback(sim_block):
     z_true = truth.sample(cps.xyz[:, 0], cps.xyz[:, 1])
     assert np.nanmax(np.abs(cps.xyz[:, 2] - z_true)) < 0.01             # on the true surface
     assert any(i.startswith("sea_") for i in cps.ids) and any(i.startswith("land_") for i in cps.ids)
+    # positions.csv: the true centres plus noise of --position-noise (default 0.02 m), named as the photos
+    assert open(os.path.join(sim_block, "positions.csv")).readline().strip() == "name,x,y,z"
+    pos = read_positions(os.path.join(sim_block, "positions.csv"))
+    assert sorted(pos) == sorted(os.listdir(os.path.join(sim_block, "photos")))
+    assert [os.path.basename(im.path) for im in colmap.images] == list(pos)
+    assert meta["position_noise"] == 0.02
+    err = np.array([pos[os.path.basename(im.path)][0] - im.pose.centre for im in colmap.images])
+    assert 0.01 < err.std() < 0.035 and np.abs(err).max() < 0.1 and abs(err.mean()) < 0.015, err
+    assert all(np.isnan(s) for _, s in pos.values())
+    # calibration/cameras.txt: the true camera, readable as the sfm verb's calibration
+    calib = load_calibration(os.path.join(sim_block, "calibration", "cameras.txt"))
+    assert (calib.model, calib.width, calib.height) == (cam.model, cam.width, cam.height)
+    assert np.allclose(calib.params, cam.params, rtol=1e-12)
+    assert os.listdir(os.path.join(sim_block, "calibration")) == ["cameras.txt"]
+    assert load_calibration(os.path.join(sim_block, "calibration")).model == cam.model
 
 
 def test_rerun_renders_nothing_and_refuses_other_settings(sim_block, run_cli):
@@ -47,6 +64,9 @@ def test_rerun_renders_nothing_and_refuses_other_settings(sim_block, run_cli):
     assert before == after
     code, _, err = run_cli("simulate", sim_block, *SMALL_BLOCK[:-2], "--seed", "4")
     assert code == 2 and "different simulated block" in err
+    for other in (["--position-noise", "0.05"], ["--cross-strip"], ["--shore-x", "-30"]):
+        code, _, err = run_cli("simulate", sim_block, *SMALL_BLOCK, *other)
+        assert code == 2 and "different simulated block" in err, other
 
 
 def _dry_offsets(block_dir: str, photos: str = "photos_dry", pairs=((0, 1), (1, 2), (4, 5), (2, 5)),
