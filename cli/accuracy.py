@@ -4,7 +4,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from .flags import Formatter, add_block_flags, add_water, block_from, check_out, ior_from, wrap
+from .flags import Formatter, add_block_flags, add_limits, add_water, block_from, check_out, ior_from, load_dsm_for, wrap
 
 
 def add_calibrate(sub: argparse._SubParsersAction) -> None:
@@ -35,6 +35,7 @@ def add_calibrate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--train-fraction", type=float, default=0.5, metavar="F", help="share used for training (0.5)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
     p.add_argument("--apply", metavar="OUT.tif", help="write corrected elevations (and OUT_depth.tif) with method 3's c")
+    add_limits(p, photos=False)
     p.add_argument("--json", action="store_true", help="print the results as JSON on the last line")
     p.set_defaults(func=_run_calibrate)
 
@@ -47,13 +48,12 @@ def _run_calibrate(args: argparse.Namespace) -> dict:
     from ..core.cf import cross_validate, depth_bands, fit_factor, pair_depths, rmse_by_training_size, write_corrected
     from ..core.checkpoints import read_checkpoints
     from ..core.evaluate import error_stats
-    from ..core.loaders import load_dsm
 
     origin = np.array(args.origin) if args.origin else None
     if args.apply:
         check_out(args, None, args.apply, "--apply")
         check_out(args, None, os.path.splitext(args.apply)[0] + "_depth.tif", "--apply")
-    dsm = load_dsm(args.dsm, origin=origin)
+    dsm = load_dsm_for(args.dsm, args, origin)
     cps = read_checkpoints(args.checkpoints, origin)
     zw = args.water_level - (origin[2] if origin is not None else 0.0)
     pairs = pair_depths(cps.ids, cps.xyz, dsm, zw, args.depths_positive, args.checkpoints)
@@ -113,6 +113,7 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--water-level", type=float, required=True, metavar="Z", help="height of the water surface")
     p.add_argument("--allow-crs-mismatch", action="store_true", help="compare even if the CRS differ")
     p.add_argument("--report", metavar="HTML", help="write the HTML report (and the JSON beside it)")
+    add_limits(p, photos=False)
     p.add_argument("--json", action="store_true", help="print the results as JSON on the last line")
     p.set_defaults(func=_run_evaluate)
 
@@ -126,7 +127,7 @@ def _run_evaluate(args: argparse.Namespace) -> dict:
                                                           **extra})
         check_out(args, None, os.path.splitext(args.report)[0] + ".json", "--report", **{"--run": args.run, **extra})
     res = evaluate_all(args.dsm, args.run, args.checkpoints, args.reference, args.reference_cloud, args.water_level,
-                       args.report, allow_crs_mismatch=args.allow_crs_mismatch)
+                       args.report, allow_crs_mismatch=args.allow_crs_mismatch, max_cells=args.max_cells)
     if not args.json:
         for name, r in res["dsms"].items():
             line = f"{name:>18}:"
@@ -161,6 +162,7 @@ def add_compare(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reference", metavar="FILE", help="reference surface (GeoTIFF)")
     p.add_argument("--iterations", type=int, default=3, metavar="K", help="iterations of the warp loops (default 3)")
     p.add_argument("--out", required=True, metavar="DIR", help="work folder (created; reruns resume)")
+    add_limits(p, photos=False)
     p.add_argument("--json", action="store_true", help="print the table as JSON on the last line")
     p.set_defaults(func=_run_compare)
 
@@ -168,13 +170,12 @@ def add_compare(sub: argparse._SubParsersAction) -> None:
 def _run_compare(args: argparse.Namespace) -> dict:
     from ..core.checkpoints import read_checkpoints
     from ..core.compare import compare_methods
-    from ..core.loaders import load_dsm
     from ..core.progress import ProgressBar
 
     block = block_from(args)
     check_out(args, block, args.out)
     cps = read_checkpoints(args.checkpoints, block.origin) if args.checkpoints else None
-    ref = load_dsm(args.reference, origin=block.origin) if args.reference else None
+    ref = load_dsm_for(args.reference, args, block.origin) if args.reference else None
     res = compare_methods(block, args.out, args.water_level, ior_from(args), cps, ref, args.iterations,
                           progress=None if args.json else ProgressBar("compare"), checkpoints_file=args.checkpoints)
     if not args.json:

@@ -62,7 +62,7 @@ def _run_warp(args: argparse.Namespace) -> dict:
     from ..core.surface import WaterSurface
 
     settings = WarpSettings(args.mode, args.step, args.jpeg_quality)
-    settings.check()
+    settings.check()                              # before the cameras are read
     check_threads(args.threads)
     n = ior_from(args)
     surface = WaterSurface.horizontal(args.water_level)

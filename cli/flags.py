@@ -38,10 +38,11 @@ def add_block_flags(p: argparse.ArgumentParser, dsm: str | None = "required") ->
                        help="provisional DSM (GeoTIFF, ASCII grid, PLY, XYZ); default: matched from the photos")
 
 
-def add_limits(p: argparse.ArgumentParser) -> None:
+def add_limits(p: argparse.ArgumentParser, photos: bool = True) -> None:
     g = p.add_argument_group("size limits (checked before anything is decoded)")
-    g.add_argument("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, metavar="N",
-                   help=f"most pixels a photo or camera may have (default {DEFAULT_MAX_PIXELS:,})")
+    if photos:
+        g.add_argument("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, metavar="N",
+                       help=f"most pixels a photo or camera may have (default {DEFAULT_MAX_PIXELS:,})")
     g.add_argument("--max-cells", type=int, default=DEFAULT_MAX_CELLS, metavar="N",
                    help=f"most cells a DSM or rasterised cloud may have (default {DEFAULT_MAX_CELLS:,})")
 

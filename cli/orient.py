@@ -217,11 +217,10 @@ def _run_sfm(args: argparse.Namespace) -> dict:
 def _run_reorient(args: argparse.Namespace) -> dict:
     from ..core.adjust import read_positions
     from ..core.progress import ProgressBar
-    from ..core.reorient import check_water, reorient_model
+    from ..core.reorient import reorient_model
 
     n = ior_from(args)
     block = block_from(args)
-    check_water(block.centres, block.names, args.water_level)
     check_out(args, block, args.out, **{"--positions": args.positions})
     table = read_positions(args.positions) if args.positions else None
     settings = _adjust_settings(args, False)

@@ -11,6 +11,11 @@ from .camera import Camera, Pose, backproject
 from .errors import InputError
 
 
+def _some(names: list[str], most: int = 5) -> str:
+    """The first names of a list, and how many more."""
+    return ", ".join(names[:most]) + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
 @dataclass(frozen=True)
 class BlockImage:
     """One oriented photo: its file name (relative to the photos folder), camera id, pose."""
@@ -95,8 +100,7 @@ class Block:
                     path, rel = os.path.join(folder, alt), alt
             resolved.append(BlockImage(im.name, im.camera_id, im.pose, path, rel))
         if missing and require:
-            shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
-            raise InputError(folder, f"{len(missing)} of {len(self.images)} photos are missing: {shown}")
+            raise InputError(folder, f"{len(missing)} of {len(self.images)} photos are missing: {_some(missing)}")
         return self.with_images(resolved)
 
     def with_images(self, images: list[BlockImage]) -> "Block":
@@ -107,9 +111,8 @@ class Block:
         """Raise naming the missing ones unless every image has its photo file attached."""
         missing = [im.name for im in self.images if not im.path]
         if missing:
-            shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
             raise InputError(self.source, f"{len(missing)} of {len(self.images)} photos are not attached "
-                             f"(no photos folder given, or not found there): {shown}")
+                             f"(no photos folder given, or not found there): {_some(missing)}")
 
     def mean_gsd(self, ground_z: float = 0.0) -> float:
         """Mean ground sample distance (m/px) at height ``ground_z`` for near-nadir photos."""

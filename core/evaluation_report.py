@@ -9,6 +9,7 @@ from .checkpoints import read_checkpoints
 from .errors import InputError, SettingsError
 from .evaluate import against_cloud, against_raster, at_checkpoints
 from .io_geotiff import epsg_of
+from .limits import DEFAULT_MAX_CELLS
 from .loaders import load_dsm
 from .runfolder import RunFolder
 from .raster import Raster
@@ -38,17 +39,17 @@ def _check_crs(a: Raster, b: Raster, what: str, path: str, allow: bool) -> None:
 
 def evaluate_all(dsms: list[str], run: str | None, checkpoints: str | None, reference: str | None,
                  reference_cloud: str | None, water_level: float, report: str | None,
-                 allow_crs_mismatch: bool = False) -> dict:
+                 allow_crs_mismatch: bool = False, max_cells: int = DEFAULT_MAX_CELLS) -> dict:
     if not (checkpoints or reference or reference_cloud):
         raise SettingsError("give at least one reference: --checkpoints, --reference or --reference-cloud")
     items = _dsm_list(dsms, run)
     cps = read_checkpoints(checkpoints) if checkpoints else None
-    ref = load_dsm(reference) if reference else None
+    ref = load_dsm(reference, max_cells=max_cells) if reference else None
     res: dict = {"water_level": water_level, "references": {"checkpoints": checkpoints, "raster": reference,
                                                              "cloud": reference_cloud}, "dsms": {}}
     rasters = {}
     for name, path in items:
-        dsm = load_dsm(path)
+        dsm = load_dsm(path, max_cells=max_cells)
         rasters[name] = dsm
         r: dict = {"path": path}
         if cps is not None:

@@ -66,7 +66,7 @@ def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np
         raise InputError(path, "DSM file does not exist")
     else:
         raise InputError(path, f"unknown DSM format (expected one of {', '.join(DSM_SUFFIXES)})")
-    if origin is not None:
-        o = np.asarray(origin, dtype=np.float64)
-        raster = raster.shifted(-o[0], -o[1], -o[2])
-    return replace(raster, source=path)
+    o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
+    # One replace: into the block's frame and tagged with its file (each replace copies the grid).
+    return replace(raster, data=raster.data + (-o[2]) if o[2] else raster.data, x0=raster.x0 + (-o[0]),
+                   y0=raster.y0 + (-o[1]), source=path)

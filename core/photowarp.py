@@ -144,14 +144,6 @@ def photo_signature(path: str) -> list:
     return [size, hashlib.sha256(head).hexdigest()[:24]]
 
 
-def raster_digest(dsm: RaycastGrid) -> str:
-    """A digest of the DSM a warp casts its rays onto (values and georeference)."""
-    r = dsm.raster
-    h = hashlib.sha256(np.ascontiguousarray(r.data, dtype=np.float64).tobytes())
-    h.update(np.array([r.x0, r.y0, r.dx, r.dy], dtype=np.float64).tobytes())
-    return h.hexdigest()[:32]
-
-
 def output_paths(block: Block, out_dir: str, stats_dir: str) -> list[tuple[str, str]]:
     """(photo, statistics) paths of every image: sub-folders mirrored, clashes and inputs refused."""
     block.require_photos()
@@ -178,7 +170,7 @@ def warp_block(block: Block, dsm: RaycastGrid, surface: WaterSurface, ior: float
     settings.check(block)
     surface.check_cameras_above(block.centres, block.names)
     paths = output_paths(block, out_dir, stats_dir)
-    digest = raster_digest(dsm)
+    digest = dsm.raster.digest()
     jobs, results = [], {}
     for im, (out, meta) in zip(block.images, paths):
         key = warp_key(block, im, dsm, surface, ior, settings, digest)

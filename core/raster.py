@@ -7,6 +7,7 @@ centre of its cell. Readers of pixel-is-point files (GeoTIFF RasterPixelIsPoint,
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -93,6 +94,12 @@ class Raster:
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
         col, row = self.colrow(x, y)
         return bilinear(self.data, col, row, inside=self.contains(x, y))
+
+    def digest(self) -> str:
+        """A digest of the values and the georeference: what a resumed step compares."""
+        h = hashlib.sha256(np.ascontiguousarray(self.data, dtype=np.float64).tobytes())
+        h.update(np.array([self.x0, self.y0, self.dx, self.dy], dtype=np.float64).tobytes())
+        return h.hexdigest()[:32]
 
     def sample_at(self, other: "Raster") -> NDArray[np.float64]:
         """This raster sampled (bilinear) at ``other``'s cell centres: an array of ``other``'s shape."""

@@ -4,8 +4,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-
-import numpy as np
 from dataclasses import asdict
 
 from .atomic import read_json, write_json
@@ -27,15 +25,8 @@ def fingerprint(block: Block, settings: CorrectionSettings, provisional: Raster 
     keep["cameras_digest"] = block_digest(block)
     keep["photos"] = sorted(real(im.path) for im in block.images if im.path)
     keep["provisional_dsm"] = None if provisional is None else (
-        real(provisional.source) if provisional.source else "sha256:" + raster_digest(provisional))
+        real(provisional.source) if provisional.source else "sha256:" + provisional.digest())
     return keep
-
-
-def raster_digest(raster: Raster) -> str:
-    """A digest of a raster's values and georeference (for a DSM handed over in memory)."""
-    h = hashlib.sha256(np.ascontiguousarray(raster.data, dtype=np.float64).tobytes())
-    h.update(np.array([raster.x0, raster.y0, raster.dx, raster.dy], dtype=np.float64).tobytes())
-    return h.hexdigest()[:32]
 
 
 def block_digest(block: Block) -> str:

@@ -11,7 +11,6 @@ import errno
 import hashlib
 import json
 import os
-import shutil
 import stat
 
 import cv2
@@ -174,6 +173,9 @@ CLI_ROWS = [
      ["60000x60000", "over the limit", "--max-pixels"]),
     ("6 an XYZ of points on a line as the DSM",
      lambda r, t: ["warp", *_block_args(r), "--dsm", _xyz_line(r), "--out", f"{t}/w"], 2, ["line.xyz"]),
+    ("6 evaluate a DSM over --max-cells",
+     lambda r, t: ["evaluate", "--dsm", f"{r}/truth.tif", "--reference", f"{r}/truth.tif", "--water-level", "0",
+                   "--max-cells", "1000"], 2, ["truth.tif", "over the limit of 1,000 cells", "--max-cells"]),
     ("7 zero focal length in COLMAP",
      lambda r, t: _warp(r, f"{t}/w", "--cameras", f"{r}/{_model_with(r, 'f0', _focal(0.0))}"), 2, ["focal"]),
     ("7 negative focal length in COLMAP",
@@ -384,4 +386,3 @@ def test_outputs_go_nowhere_near_the_inputs_in_the_core_too(blk, tmp_path):
         run_correction(block, f"{blk}/photos/run", CorrectionSettings(0.0, 1.34, dsm_source="external"),
                        provisional_dsm=f"{blk}/truth.tif")
     assert not os.path.exists(f"{blk}/photos/run")
-    shutil.rmtree(f"{blk}/photos/run", ignore_errors=True)
