@@ -1,22 +1,62 @@
-"""Check points: ``id, x, y, z`` rows in CSV (header optional, delimiter sniffed)."""
+"""Check points (and GCPs) from survey files: columns found by their names.
+
+Read:
+
+* a table with a header, columns in any order, extra columns ignored: the id from
+  Point, Name, Label or ID; x from X, Easting, East or E; y from Y, Northing, North or
+  N; z from Z, Elevation, Altitude or H (Height or Ellipsoidal height only where no
+  other z column is there). Names are compared case-blind and trimmed, units in
+  brackets (``Easting (m)``) and ``/`` alternatives (Metashape's ``X/East``) are
+  understood; a Metashape export's header in its last ``#`` line is used. Emlid Reach
+  CSV (Name, Code, Easting, Northing, Elevation, ..., Ellipsoidal height, ..., CS name),
+  Metashape marker exports and plain ``id,x,y,z`` files are such tables;
+* a table without a header: ``id,x,y,z``, or the order the caller names in ``layout``
+  (``pnezd``: id, northing, easting, z; ``penzd``: id, easting, northing, z);
+* an OpenDroneMap ``gcp_list.txt``: the CRS on the first line (a proj string,
+  ``EPSG:xxxx`` or ``WGS84 UTM 32N``), then ``geo_x geo_y geo_z im_x im_y image
+  [gcp_name] [extra...]`` one row an image observation; one point a gcp_name, or where
+  there are no names, one point a distinct geo_x, geo_y, geo_z.
+
+Commas, semicolons (then ``1234,56`` decimal commas too), tabs or plain white space
+separate the values. What the reader decided (which columns gave x, y, z; the CRS
+line) is in :attr:`CheckPoints.notes`, the CRS text in :attr:`CheckPoints.crs`.
+"""
 from __future__ import annotations
 
 import csv
-import io
+import math
 import os
+import re
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .atomic import atomic_path
-from .errors import InputError
+from .errors import InputError, SettingsError
+
+LAYOUTS = ("auto", "xyz", "pnezd", "penzd")
+# column of (id, x, y, z) for a file without a header
+_POSITIONS = {"xyz": (0, 1, 2, 3), "penzd": (0, 1, 2, 3), "pnezd": (0, 2, 1, 3)}
+_ROLES = ("id", "x", "y", "z")
+_NAMES = {
+    "id": {"point", "name", "label", "id", "point id", "point name"},
+    "x": {"x", "easting", "east", "e"},
+    "y": {"y", "northing", "north", "n"},
+    "z": {"z", "elevation", "altitude", "h"},
+    "z?": {"ellipsoidal height", "height"},      # z only where no column above gives it
+    "geo": {"longitude", "latitude", "lon", "lat", "long"},
+}
+_CRS_LINE = re.compile(r"['\"]?(\+proj=|epsg:\d+\b|wgs ?84 +utm +\d{1,2} *[ns]\b)", re.IGNORECASE)
+_DECIMAL_COMMA = re.compile(r"[+-]?\d*,\d+")
 
 
 @dataclass(frozen=True)
 class CheckPoints:
     ids: list[str]
     xyz: NDArray[np.float64]    # (N, 3) in the block's local frame
+    notes: tuple[str, ...] = ()     # what the reader decided, one line each, to print
+    crs: str | None = None          # the CRS the file states (gcp_list's first line, ...), as written
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -33,45 +73,206 @@ def write_checkpoints(path: str | os.PathLike[str], rows: list[tuple[str, float,
             w.writerow([pid, f"{x + o[0]:.4f}", f"{y + o[1]:.4f}", f"{z + o[2]:.4f}"])
 
 
-def read_checkpoints(path: str | os.PathLike[str], origin: NDArray[np.float64] | None = None) -> CheckPoints:
-    """Read check points; ``origin`` is subtracted (into the block's local frame)."""
+def read_checkpoints(path: str | os.PathLike[str], origin: NDArray[np.float64] | None = None,
+                     layout: str = "auto") -> CheckPoints:
+    """Read check points; ``origin`` is subtracted (into the block's local frame).
+
+    ``layout`` is the column order of a file without a header (``auto`` = ``xyz`` =
+    id, x, y, z; ``pnezd``; ``penzd``); where the file has a header it must agree.
+    """
+    if layout not in LAYOUTS:
+        raise SettingsError(f"check point layout must be one of {', '.join(LAYOUTS)}, not {layout!r}")
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise InputError(path, "check point file does not exist")
     with open(path, encoding="utf-8-sig") as fh:
-        text = fh.read()
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
+        lines = [(n, ln) for n, ln in enumerate(fh.read().splitlines(), 1) if ln.strip()]
+    data = [(n, ln) for n, ln in lines if not ln.lstrip().startswith("#")]
+    if not data:
         raise InputError(path, "no check points")
-    try:
-        dialect = csv.Sniffer().sniff(lines[0] + "\n" + "\n".join(lines[1:5]), delimiters=",;\t ")
-    except csv.Error:
-        dialect = csv.excel
-    rows = list(csv.reader(io.StringIO("\n".join(lines)), dialect))
-    first = [c.strip() for c in rows[0] if c.strip()]
-    has_header = len(first) >= 4 and not _is_number(first[1])
-    ids, xyz, seen = [], [], set()
-    start = 1 if has_header else 0
-    for lineno, row in enumerate(rows[start:], start=start + 1):
-        cells = [c.strip() for c in row if c.strip()]
-        if len(cells) < 4:
-            raise InputError(path, f"line {lineno}: expected id, x, y, z; got {len(cells)} value(s)")
-        try:
-            vals = [float(c) for c in cells[1:4]]
-        except ValueError:
-            raise InputError(path, f"line {lineno}: x, y, z must be numbers, got {cells[1:4]}") from None
-        if cells[0] in seen:
-            raise InputError(path, f"line {lineno}: duplicate check point id {cells[0]!r}")
-        seen.add(cells[0])
-        ids.append(cells[0])
-        xyz.append(vals)
+    crs = None
+    if _CRS_LINE.match(data[0][1].strip()):
+        crs = data[0][1].strip()
+        notes = [f"CRS {crs!r} (line {data[0][0]}, OpenDroneMap gcp_list)"]
+        lines = data = data[1:]
+        rows = [(n, ln.split("#", 1)[0].split()) for n, ln in data]
+        rows = [(n, cells) for n, cells in rows if cells]
+        if not rows:
+            raise InputError(path, "no check points after the CRS line")
+        if len(rows[0][1]) >= 6 and all(_number(c, None) is not None for c in rows[0][1][:5]):
+            if layout not in ("auto", "xyz"):
+                raise SettingsError(f"{path}: an OpenDroneMap gcp_list has no layout to choose (got {layout!r})")
+            ids, xyz = _gcp_list(path, rows, notes)
+        else:
+            ids, xyz, _ = _table(path, lines, data, layout, notes)
+    else:
+        notes = []
+        ids, xyz, crs = _table(path, lines, data, layout, notes)
     o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
-    return CheckPoints(ids, np.asarray(xyz, dtype=np.float64).reshape(-1, 3) - o)
+    return CheckPoints(ids, np.asarray(xyz, dtype=np.float64).reshape(-1, 3) - o, tuple(notes), crs)
 
 
-def _is_number(s: str) -> bool:
+# ------------------------------------------------------------------------------------------ tables
+def _table(path: str, lines: list[tuple[int, str]], data: list[tuple[int, str]], layout: str,
+           notes: list[str]) -> tuple[list[str], list[list[float]], str | None]:
+    """Rows of a table (header or not): ids, coordinates and the CRS it names, if any."""
+    delim = next((d for d in ("\t", ";", ",") if d in data[0][1]), None)    # None: white space
+    first = _split(data[0][1], delim)
+    header: tuple[int, list[str]] | None = None
+    crs = None
+    if all(_number(c, delim) is None for c in first):
+        header, data = (data[0][0], first), data[1:]
+    else:     # Metashape: the header is the last comment line before the rows
+        comments = [(n, ln.lstrip().lstrip("#")) for n, ln in lines if n < data[0][0] and ln.lstrip().startswith("#")]
+        for n, text in comments:
+            m = re.match(r"\s*coordinate ?system\s*:\s*(.+)", text, re.IGNORECASE)
+            if m:
+                crs = m.group(1).strip()
+                notes.append(f"CRS {crs!r} (line {n})")
+        if comments:
+            n, text = comments[-1]
+            names = _split(text, delim)
+            if len(names) == len(first):
+                try:
+                    _columns(path, n, names, [])
+                    header = (n, names)
+                except InputError:
+                    pass
+    if header is not None:
+        hl, names = header
+        cols = _header_columns(path, hl, names, layout, notes)
+        k = next((k for k, c in enumerate(names) if _norm(c) == "cs name"), None)    # Emlid
+        if k is not None and crs is None and data:
+            cells = _split(data[0][1], delim)
+            if k < len(cells) and cells[k]:
+                crs = cells[k]
+                notes.append(f"CRS {crs!r} (column {names[k]!r}, line {data[0][0]})")
+    else:
+        cols = _POSITIONS["xyz" if layout == "auto" else layout]
+        notes.append("no header: columns read as " + ("id, x, y, z" if layout == "auto" else
+                     f"{layout.upper()} (" + ", ".join(f"{r} = column {c + 1}" for r, c in zip(_ROLES, cols)) + ")"))
+    ids: list[str] = []
+    xyz: list[list[float]] = []
+    seen: dict[str, int] = {}
+    need = max(cols) + 1
+    for n, ln in data:
+        cells = _split(ln, delim)
+        if len(cells) < need:
+            raise InputError(path, f"line {n}: expected id, x, y, z in {need} columns; got {len(cells)} value(s)")
+        pid = cells[cols[0]]
+        vals = [_number(cells[c], delim) for c in cols[1:]]
+        if any(v is None for v in vals):
+            raise InputError(path, f"line {n}: x, y, z must be numbers, got {[cells[c] for c in cols[1:]]}")
+        if not pid:
+            raise InputError(path, f"line {n}: the check point has no id")
+        if pid in seen:
+            raise InputError(path, f"line {n}: duplicate check point id {pid!r} (first on line {seen[pid]})")
+        seen[pid] = n
+        ids.append(pid)
+        xyz.append(vals)    # type: ignore[arg-type]
+    if not ids:
+        raise InputError(path, "no check points")
+    return ids, xyz, crs
+
+
+def _header_columns(path: str, line: int, names: list[str], layout: str, notes: list[str]) -> tuple[int, ...]:
+    """The columns of id, x, y, z a header names; a ``layout`` given must agree with it."""
+    if layout == "auto":
+        return _columns(path, line, names, notes)
+    want = _POSITIONS[layout]
     try:
-        float(s)
-        return True
+        cols = _columns(path, line, names, [])
+    except InputError as e:
+        notes.append(f"header on line {line} not used ({e.problem}); columns by layout {layout}")
+        return want
+    for role, c, w in zip(_ROLES, cols, want):
+        if c != w:
+            raise InputError(path, f"line {line}: the header gives {role} in column {c + 1} ({names[c]!r}) "
+                                   f"but layout {layout} puts it in column {w + 1}")
+    notes.append(f"header on line {line} agrees with layout {layout}")
+    return want
+
+
+def _columns(path: str, line: int, names: list[str], notes: list[str]) -> tuple[int, int, int, int]:
+    """The columns of id, x, y, z in a header, or refuse naming what is missing or twice there."""
+    found: dict[str, list[int]] = {}
+    for k, name in enumerate(names):
+        found.setdefault(_role(name) or "", []).append(k)
+    def label(k: int) -> str:
+        return f"{names[k]!r} (column {k + 1})"
+    zs = found.get("z") or found.get("z?") or []
+    cols = []
+    for role in _ROLES:
+        ks = zs if role == "z" else found.get(role, [])
+        if len(ks) > 1:
+            raise InputError(path, f"line {line}: columns {' and '.join(label(k) for k in ks)} all give {role}; "
+                                   "keep one or rename the others")
+        if not ks:
+            known = "/".join(sorted(_NAMES[role] | (_NAMES["z?"] if role == "z" else set())))
+            geo = [names[k] for k in found.get("geo", [])]
+            hint = f"; {', '.join(map(repr, geo))}: geographic coordinates are not read, project them first" \
+                if geo and role in ("x", "y") else ""
+            raise InputError(path, f"line {line}: no column gives {role} (a column named {known}){hint}; "
+                                   f"columns are {', '.join(map(repr, names))}")
+        cols.append(ks[0])
+    notes.append("columns: " + ", ".join(f"{role} from {label(k)}" for role, k in zip(_ROLES, cols)))
+    if found.get("z") and found.get("z?"):
+        notes.append(f"z from {label(cols[3])}, not {', '.join(label(k) for k in found['z?'])}")
+    elif found.get("z?"):
+        notes.append(f"z from {label(cols[3])}: no Z, Elevation, Altitude or H column")
+    return cols[0], cols[1], cols[2], cols[3]
+
+
+def _role(name: str) -> str | None:
+    """id, x, y, z, z? (a height), geo or None for a column name; ``X/East``: every part must agree."""
+    roles = {next((r for r, s in _NAMES.items() if p.strip() in s), None) for p in _norm(name).split("/")}
+    return roles.pop() if len(roles) == 1 else None
+
+
+def _norm(name: str) -> str:
+    """Lower case, units in brackets dropped, ``_`` as a space, white space folded."""
+    s = re.sub(r"[(\[{][^)\]}]*[)\]}]", " ", name.strip().lstrip("#").lower())
+    return " ".join(s.replace("_", " ").split())
+
+
+def _split(line: str, delim: str | None) -> list[str]:
+    if delim is None:
+        return line.split()
+    return [c.strip() for c in next(csv.reader([line], delimiter=delim))]
+
+
+def _number(cell: str, delim: str | None) -> float | None:
+    """A finite number; ``1234,56`` too where commas do not separate the values."""
+    if delim != "," and _DECIMAL_COMMA.fullmatch(cell):
+        cell = cell.replace(",", ".")
+    try:
+        v = float(cell)
     except ValueError:
-        return False
+        return None
+    return v if math.isfinite(v) else None
+
+
+# ------------------------------------------------------------------------------------------ gcp_list
+def _gcp_list(path: str, rows: list[tuple[int, list[str]]], notes: list[str]) -> tuple[list[str], list[list[float]]]:
+    """OpenDroneMap's observations, one point a gcp_name (or a distinct geo_x, geo_y, geo_z)."""
+    points: dict[object, tuple[str, list[float], int]] = {}
+    named = 0
+    for n, cells in rows:
+        geo = [_number(c, None) for c in cells[:5]]
+        if len(cells) < 6 or any(v is None for v in geo):
+            raise InputError(path, f"line {n}: expected geo_x geo_y geo_z im_x im_y image_name [gcp_name]; "
+                                   f"got {' '.join(cells)!r}")
+        xyz = geo[:3]
+        key: object = ("name", cells[6]) if len(cells) > 6 else ("xyz", tuple(xyz))
+        named += len(cells) > 6
+        if key not in points:
+            points[key] = (cells[6] if len(cells) > 6 else f"line{n}", xyz, n)   # type: ignore[assignment]
+        elif points[key][1] != xyz:
+            pid, other, first = points[key]
+            raise InputError(path, f"line {n}: gcp {pid!r} at {' '.join(cells[:3])} but at "
+                                   f"{' '.join(f'{v:g}' for v in other)} on line {first}")
+    how = ("by gcp_name" if named == len(rows) else "by identical geo_x geo_y geo_z (no gcp_name)" if not named
+           else "by gcp_name, rows without one by identical geo_x geo_y geo_z")
+    notes.append(f"{len(rows)} image observations of {len(points)} points, grouped {how}; "
+                 "x, y, z from geo_x, geo_y, geo_z")
+    return [p[0] for p in points.values()], [p[1] for p in points.values()]
