@@ -15,7 +15,16 @@ deeper than 0.5 m, in metres and in GSD, with the coverage. Results also go to
 WORK/accuracy.json. Nothing here is tuned to these blocks: they are the simulator's
 defaults with other heights, water levels, lenses and seeds.
 
-Usage: python bench/accuracy.py [--work DIR] [--quick] [--iterations K] [--blocks NAME ...]
+``--poses sfm`` benches the loop on estimated poses instead (issue 9): ``bathywarp sfm``
+over the wet photos and over the dry renders (the floor: plain SfM with the same 2 cm
+position noise, no refraction), with the true calibration held and the simulator's
+noisy positions.csv as the datum; then the snell loop on the plain-SfM poses with
+``--reorient none``, ``ba`` and ``retriangulate``, beside the loop on the true poses.
+Each row gives the pose errors (rotation RMS in degrees, centre RMS in metres, against the
+true model) and the final seabed RMSE and mean error. The block ``coast60_sliver``
+has land only along one edge, so that the far strip's photos see no land.
+
+Usage: python bench/accuracy.py [--work DIR] [--quick] [--iterations K] [--blocks NAME ...] [--poses true|sfm]
 """
 from __future__ import annotations
 
@@ -48,8 +57,13 @@ BLOCKS = {
                 "--sensor-mm", "17.3", "--strips", "3", "--photos-per-strip", "5", "--overlap", "75",
                 "--sidelap", "65", "--attitude-noise", "1.5", "--seed", "12", "--max-depth", "8",
                 "--land-height", "2", "--distortion=-0.03,0.004,0,0", "--ior", "1.338"],
+    # The coast block with land only along its west edge: the far strips see no land at all.
+    "coast60_sliver": ["--height", "60", "--water-level", "0", "--format", "1000x750", "--strips", "3",
+                       "--photos-per-strip", "6", "--seed", "13", "--max-depth", "6", "--land-height", "3",
+                       "--shore-x", "-22"],
 }
 QUICK = ["--format", "640x480"]
+SFM_BLOCKS = ("coast60", "coast60_sliver")
 
 
 def simulate(work: str, name: str, quick: bool, samples: int) -> str:
@@ -122,6 +136,96 @@ def bench_block(block_dir: str, iterations: int) -> dict:
     return res
 
 
+def _pose_errors(model: str, truth: str) -> dict:
+    from bathywarp.core.adjust import pose_errors
+    from bathywarp.core.io_colmap import read_colmap
+
+    est, true = read_colmap(model), {im.name: im.pose for im in read_colmap(truth).images}
+    return pose_errors([im.pose for im in est.images], [true[im.name] for im in est.images])
+
+
+def _land_share(block_dir: str) -> dict:
+    """How many photos see land (any true DSM cell above the water in the footprint's cells they see)."""
+    from bathywarp.core.camera import project
+
+    meta = json.load(open(os.path.join(block_dir, "survey.json")))
+    wet = load_cameras(os.path.join(block_dir, "colmap"), os.path.join(block_dir, "photos"))
+    truth = load_dsm(os.path.join(block_dir, "truth_dsm.tif"), origin=wet.origin)
+    rows, cols = np.nonzero(np.isfinite(truth.data) & (truth.data > meta["water_level"] - wet.origin[2]))
+    xyz = np.column_stack([*truth.xy(cols, rows), truth.data[rows, cols]]) if rows.size else np.zeros((0, 3))
+    seeing = 0
+    for im in wet.images:
+        cam = wet.camera_of(im)
+        px = project(cam, im.pose, xyz) if len(xyz) else np.zeros((0, 2))
+        inside = (px[:, 0] >= 0) & (px[:, 0] < cam.width) & (px[:, 1] >= 0) & (px[:, 1] < cam.height)
+        seeing += bool(inside.any())
+    return {"photos": len(wet.images), "photos_seeing_land": seeing}
+
+
+def bench_poses(block_dir: str, iterations: int) -> dict:
+    """The loop on poses from plain SfM (none, ba, retriangulate) beside the true poses, with pose errors."""
+    meta = json.load(open(os.path.join(block_dir, "survey.json")))
+    zw, n = meta["water_level"], meta["ior"]
+    truth_model = os.path.join(block_dir, "colmap")
+    truth = os.path.join(block_dir, "truth_dsm.tif")
+    runs = os.path.join(block_dir, "bench_poses")
+    res: dict = {"block": block_dir, "water_level": zw, "ior": n, "position_noise_m": meta.get("position_noise"),
+                 "rows": [], "seconds": {}, **_land_share(block_dir)}
+    common = ["--positions", os.path.join(block_dir, "positions.csv"),
+              "--calibration", os.path.join(block_dir, "calibration", "cameras.txt"), "--json"]
+    for photos, name in (("photos_dry", "sfm_dry"), ("photos", "sfm_wet")):
+        out = os.path.join(runs, name)
+        t = time.perf_counter()
+        if not os.path.isdir(out) and cli(["sfm", "--images", os.path.join(block_dir, photos), "--out", out,
+                                           *common]) != 0:
+            raise SystemExit(f"sfm on {photos} failed")
+        res["seconds"][name] = round(time.perf_counter() - t, 1)
+        res[name] = _pose_errors(out, truth_model)
+    wet = os.path.join(block_dir, "photos")
+    loops = [("true poses", truth_model, "none"), ("plain SfM poses", os.path.join(runs, "sfm_wet"), "none"),
+             ("SfM + adjustment (ba)", os.path.join(runs, "sfm_wet"), "ba"),
+             ("SfM + retriangulate", os.path.join(runs, "sfm_wet"), "retriangulate")]
+    for label, model, how in loops:
+        out = os.path.join(runs, "correct_" + ("true" if model == truth_model else how))
+        t = time.perf_counter()
+        argv = ["correct", "--images", wet, "--cameras", model, "--water-level", str(zw), "--ior", str(n),
+                "--mode", "snell", "--iterations", str(iterations), "--tolerance", "0", "--keep-going",
+                "--reorient", how, "--reference", truth, "--out", out, "--json"]
+        if how != "none":
+            argv[-2:-2] = ["--positions", os.path.join(block_dir, "positions.csv")]
+        if cli(argv) != 0:
+            raise SystemExit(f"correct {label} failed")
+        res["seconds"][label] = round(time.perf_counter() - t, 1)
+        rep = json.load(open(os.path.join(out, "report.json")))
+        final = rep["iterations"][-1]
+        poses = {"true poses": None, "plain SfM poses": res["sfm_wet"],
+                 "SfM + adjustment (ba)": _pose_errors(os.path.join(out, "reorient"), truth_model) if how == "ba"
+                 else None}.get(label)
+        if how == "retriangulate":
+            poses = _pose_errors(os.path.join(out, f"iter_{final['iteration']:02d}", "poses"), truth_model)
+        r = row(label, final["iteration"], final["accuracy"])
+        r["poses"] = poses
+        res["rows"].append(r)
+    return res
+
+
+def print_poses(res: dict) -> None:
+    print(f"\n{res['block']}: poses from SfM, water level {res['water_level']:g}, n = {res['ior']:.4f}, position "
+          f"noise {res['position_noise_m']} m; {res['photos_seeing_land']} of {res['photos']} photos see land")
+    for name, label in (("sfm_dry", "plain SfM, dry renders (floor)"), ("sfm_wet", "plain SfM, wet photos")):
+        e = res[name]
+        print(f"{label:34s} rotation {e['rotation_rms_deg']:.4f} deg RMS (max {e['rotation_max_deg']:.4f}), "
+              f"centres {e['centre_rms_m']:.4f} m RMS (max {e['centre_max_m']:.4f})")
+    print(f"{'loop on':26s} {'iter':>4} {'rot deg':>8} {'centre m':>9} {'RMSE m':>8} {'ME m':>8} {'RMSE GSD':>9} "
+          f"{'cover':>6}")
+    for r in res["rows"]:
+        p = r["poses"]
+        rot, cen = (f"{p['rotation_rms_deg']:8.4f}", f"{p['centre_rms_m']:9.4f}") if p else (f"{'0':>8}", f"{'0':>9}")
+        print(f"{r['method']:26s} {str(r['iteration']):>4} {rot} {cen} {r['rmse_m']:8.3f} {r['me_m']:+8.3f} "
+              f"{r['rmse_gsd']:9.2f} {100 * r['coverage']:5.1f}%")
+    print("run times (s): " + ", ".join(f"{k} {v}" for k, v in res["seconds"].items()))
+
+
 def print_block(res: dict) -> None:
     print(f"\n{res['block']}: GSD {res['gsd']:.4f} m, water level {res['water_level']:g}, n = {res['ior']:.4f}")
     fp = res["fixed_point"]
@@ -141,14 +245,25 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="640x480 photos: a few minutes instead of a quarter hour")
     ap.add_argument("--iterations", type=int, default=4)
     ap.add_argument("--samples", type=int, default=12, help="Cycles samples per pixel")
-    ap.add_argument("--blocks", nargs="+", default=list(BLOCKS), choices=list(BLOCKS))
+    ap.add_argument("--blocks", nargs="+", choices=list(BLOCKS),
+                    help=f"default: {' '.join(b for b in BLOCKS if b not in SFM_BLOCKS[1:])} for true poses, "
+                         f"{' '.join(SFM_BLOCKS)} with --poses sfm")
+    ap.add_argument("--poses", choices=("true", "sfm"), default="true",
+                    help="true: every method on the true poses; sfm: the loop on poses from plain SfM "
+                         "(none, ba, retriangulate) beside the true poses, with pose errors")
     args = ap.parse_args()
+    blocks = args.blocks or (list(SFM_BLOCKS) if args.poses == "sfm" else [b for b in BLOCKS if b != "coast60_sliver"])
     results = []
-    for name in args.blocks:
+    for name in blocks:
         block = simulate(args.work, name, args.quick, args.samples)
-        results.append(bench_block(block, args.iterations))
-        print_block(results[-1])
-    with open(os.path.join(args.work, "accuracy.json"), "w", encoding="utf-8") as fh:
+        if args.poses == "sfm":
+            results.append(bench_poses(block, args.iterations))
+            print_poses(results[-1])
+        else:
+            results.append(bench_block(block, args.iterations))
+            print_block(results[-1])
+    name = "accuracy.json" if args.poses == "true" else "accuracy_sfm_poses.json"
+    with open(os.path.join(args.work, name), "w", encoding="utf-8") as fh:
         json.dump(results, fh, indent=1)
 
 

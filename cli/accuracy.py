@@ -4,7 +4,8 @@ from __future__ import annotations
 import argparse
 import os
 
-from .flags import Formatter, add_block_flags, add_limits, add_water, block_from, check_out, ior_from, load_dsm_for, wrap
+from .flags import (Formatter, add_block_flags, add_checkpoints, add_limits, add_water, block_from, check_out, ior_from,
+                    load_dsm_for, say_notes, wrap)
 
 
 def add_calibrate(sub: argparse._SubParsersAction) -> None:
@@ -26,7 +27,7 @@ def add_calibrate(sub: argparse._SubParsersAction) -> None:
               bathywarp calibrate-cf --dsm run/iter_00/dsm.tif --checkpoints cps.csv \\
                   --water-level 0 --trials 1000 --apply corrected.tif"""))
     p.add_argument("--dsm", required=True, metavar="FILE", help="the apparent (uncorrected) DSM")
-    p.add_argument("--checkpoints", required=True, metavar="CSV", help="id,x,y,z (header optional, delimiter sniffed)")
+    add_checkpoints(p, required=True)
     p.add_argument("--water-level", type=float, required=True, metavar="Z", help="height of the water surface")
     p.add_argument("--depths-positive", action="store_true", help="the z column holds depths below the water")
     p.add_argument("--origin", type=float, nargs=3, metavar=("X0", "Y0", "Z0"), default=None,
@@ -54,7 +55,8 @@ def _run_calibrate(args: argparse.Namespace) -> dict:
         check_out(args, None, args.apply, "--apply")
         check_out(args, None, os.path.splitext(args.apply)[0] + "_depth.tif", "--apply")
     dsm = load_dsm_for(args.dsm, args, origin)
-    cps = read_checkpoints(args.checkpoints, origin)
+    cps = read_checkpoints(args.checkpoints, origin, args.layout)
+    say_notes(args, cps.notes)
     zw = args.water_level - (origin[2] if origin is not None else 0.0)
     pairs = pair_depths(cps.ids, cps.xyz, dsm, zw, args.depths_positive, args.checkpoints)
     c = fit_factor(pairs.apparent, pairs.real)
@@ -107,7 +109,7 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
               bathywarp evaluate --run run/ --checkpoints cps.csv --water-level 0 --report report.html"""))
     p.add_argument("--dsm", nargs="+", default=[], metavar="FILE", help="DSMs to evaluate")
     p.add_argument("--run", metavar="DIR", help="evaluate every iteration of this correction run")
-    p.add_argument("--checkpoints", metavar="CSV", help="check points id,x,y,z")
+    add_checkpoints(p)
     p.add_argument("--reference", metavar="FILE", help="reference raster (GeoTIFF, ASCII grid)")
     p.add_argument("--reference-cloud", metavar="FILE", help="reference point cloud (LAS/LAZ, PLY, XYZ)")
     p.add_argument("--water-level", type=float, required=True, metavar="Z", help="height of the water surface")
@@ -127,7 +129,9 @@ def _run_evaluate(args: argparse.Namespace) -> dict:
                                                           **extra})
         check_out(args, None, os.path.splitext(args.report)[0] + ".json", "--report", **{"--run": args.run, **extra})
     res = evaluate_all(args.dsm, args.run, args.checkpoints, args.reference, args.reference_cloud, args.water_level,
-                       args.report, allow_crs_mismatch=args.allow_crs_mismatch, max_cells=args.max_cells)
+                       args.report, allow_crs_mismatch=args.allow_crs_mismatch, max_cells=args.max_cells,
+                       layout=args.layout)
+    say_notes(args, res.get("notes", []))
     if not args.json:
         for name, r in res["dsms"].items():
             line = f"{name:>18}:"
@@ -158,7 +162,7 @@ def add_compare(sub: argparse._SubParsersAction) -> None:
                   --checkpoints cps.csv --reference truth.tif --out cmp"""))
     add_block_flags(p, dsm=None)
     add_water(p)
-    p.add_argument("--checkpoints", metavar="CSV", help="check points id,x,y,z")
+    add_checkpoints(p)
     p.add_argument("--reference", metavar="FILE", help="reference surface (GeoTIFF)")
     p.add_argument("--iterations", type=int, default=3, metavar="K", help="iterations of the warp loops (default 3)")
     p.add_argument("--out", required=True, metavar="DIR", help="work folder (created; reruns resume)")
@@ -174,7 +178,8 @@ def _run_compare(args: argparse.Namespace) -> dict:
 
     block = block_from(args)
     check_out(args, block, args.out)
-    cps = read_checkpoints(args.checkpoints, block.origin) if args.checkpoints else None
+    cps = read_checkpoints(args.checkpoints, block.origin, args.layout) if args.checkpoints else None
+    say_notes(args, cps.notes if cps else [])
     ref = load_dsm_for(args.reference, args, block.origin) if args.reference else None
     res = compare_methods(block, args.out, args.water_level, ior_from(args), cps, ref, args.iterations,
                           progress=None if args.json else ProgressBar("compare"), checkpoints_file=args.checkpoints)

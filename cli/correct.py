@@ -8,7 +8,7 @@ import sys
 
 from ..core.errors import BathywarpError
 from ..core.settings import DEFAULTS as D
-from ..core.settings import MODES
+from ..core.settings import MODES, REORIENT_MODES
 from .flags import (Formatter, add_block_flags, add_limits, add_matching, add_water, block_from, check_out, ior_from,
                     load_dsm_for, wrap)
 
@@ -191,14 +191,17 @@ def add_correct(sub: argparse._SubParsersAction) -> None:
                    help="who builds each iteration's DSM (default embedded)")
     p.add_argument("--resume-with", metavar="DSM", help="the external DSM of the iteration the run waits for")
     p.add_argument("--reference", metavar="FILE", help="a true surface to report each iteration's accuracy against")
-    p.add_argument("--reorient", choices=("none", "ba"), default="none",
-                   help="ba: first re-orient the photos through the water (the refraction-aware bundle "
-                        "adjustment of 'bathywarp reorient', on the model's tie points or on SIFT tie points "
-                        "triangulated with the poses held), kept in OUT/reorient/ for resumes; for poses from "
-                        "plain SfM over the wet photos (default none: the poses are used as given)")
+    p.add_argument("--reorient", choices=("auto",) + REORIENT_MODES, default="auto",
+                   help="what the loop does with the poses. ba: first re-orient the photos through the water (the "
+                        "refraction-aware bundle adjustment of 'bathywarp reorient', on the model's tie points or on "
+                        "SIFT tie points triangulated with the poses held), kept in OUT/reorient/; retriangulate: "
+                        "orient each iteration's corrected photos afresh (SIFT tie points, straight adjustment; "
+                        "OUT/iter_kk/poses/) and use those poses from then on; none: the poses as given. auto "
+                        "(default): ba for a model of plain 'bathywarp sfm' over the wet photos, none otherwise "
+                        "(poses already adjusted through the water, or from elsewhere)")
     p.add_argument("--positions", metavar="CSV",
-                   help="with --reorient ba: camera positions name,x,y,z[,sigma] as the datum (default: the "
-                        "given camera centres)")
+                   help="with --reorient ba or retriangulate: camera positions name,x,y,z[,sigma] as the datum "
+                        "(default: the given camera centres)")
     p.add_argument("--keep-going", action="store_true",
                    help="run every iteration even when the loop diverges (the submerged change grows twice in a "
                         "row, or the DSM loses half its cells); by default it stops and keeps the best iteration")
@@ -212,24 +215,32 @@ def _run_correct(args: argparse.Namespace) -> dict:
     from ..core.pipeline import CorrectionSettings, run_correction, validate
     from ..core.progress import ProgressBar
 
+    from ..core.adjust import read_positions
+    from ..core.reorient import default_reorient
+
+    block = block_from(args)
+    reorient = default_reorient(block) if args.reorient == "auto" else args.reorient
+    if args.positions and reorient == "none":
+        raise BathywarpError("--positions is the datum of a re-orientation: it needs --reorient ba or retriangulate"
+                             + (" (auto chose none for these poses)" if args.reorient == "auto" else ""))
     settings = CorrectionSettings(water_level=args.water_level, ior=ior_from(args), mode=args.mode,
                                   iterations=args.iterations, tolerance=args.tolerance, step=args.step,
                                   cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None,
                                   dsm_source=args.dsm_source, threads=args.threads, relaxation=args.relaxation,
-                                  stop_on_divergence=not args.keep_going)
+                                  stop_on_divergence=not args.keep_going, reorient=reorient)
     settings.check()
-    block = block_from(args)
     validate(block, settings, {"--dsm": args.dsm, "--resume-with": args.resume_with, "--reference": args.reference},
              args.max_pixels, args.max_cells)
     check_out(args, block, args.out, **{"--positions": args.positions})
-    if args.reorient == "ba":
-        block = _reoriented(args, block, settings)
+    positions = read_positions(args.positions) if args.positions else None
     reference, provisional, resume_with = (load_dsm_for(p, args, block.origin) if p else None
                                            for p in (args.reference, args.dsm, args.resume_with))
     rep = run_correction(block, args.out, settings, provisional_dsm=provisional, resume_with=resume_with,
                          reference=reference, progress=None if args.json else ProgressBar("correct"),
-                         max_pixels=args.max_pixels, max_cells=args.max_cells)
+                         max_pixels=args.max_pixels, max_cells=args.max_cells, positions=positions)
     if not args.json:
+        if rep.get("reorient"):
+            print(_reoriented_line(rep["reorient"]))
         print(format_report(rep))
     if rep.get("diverged"):
         print(f"{PROG} correct: warning: the loop diverged; the final DSM is iteration {rep['best_iteration']}'s "
@@ -239,24 +250,12 @@ def _run_correct(args: argparse.Namespace) -> dict:
     return rep
 
 
-def _reoriented(args: argparse.Namespace, block, settings):
-    """The block re-oriented through the water into OUT/reorient (read back on a rerun)."""
-    from ..core.adjust import read_positions
-    from ..core.progress import ProgressBar
-    from ..core.reorient import reoriented_block
-    from ..core.runfolder import RunFolder
-    from ..core.runlock import FolderLock
-
-    table = read_positions(args.positions) if args.positions else None
-    with FolderLock(args.out):
-        block, summary = reoriented_block(block, args.images, RunFolder(args.out).reoriented, settings.water_level,
-                                          settings.ior, table, progress=None if args.json else ProgressBar("reorient"))
-    if summary is not None and not args.json:
-        print(f"re-oriented through the water ({summary['tie_points_from']}): {summary['tie_points']} tie points, "
-              f"{summary['seabed_points']} on the seabed; largest change {summary['rotation_change_max_deg']:.4f} deg, "
-              f"{summary['centre_change_max_m']:.4f} m; RMS {summary['rms_refracted_before_px']:.3f} -> "
-              f"{summary['rms_after_px']:.3f} px")
-    return block
+def _reoriented_line(summary: dict) -> str:
+    """One line on the re-orientation through the water (--reorient ba)."""
+    return (f"re-oriented through the water ({summary.get('tie_points_from', 'tie points')}): "
+            f"{summary['tie_points']} tie points, {summary['seabed_points']} on the seabed; largest change "
+            f"{summary['rotation_change_max_deg']:.4f} deg, {summary['centre_change_max_m']:.4f} m; RMS "
+            f"{summary['rms_refracted_before_px']:.3f} -> {summary['rms_after_px']:.3f} px")
 
 
 def format_report(rep: dict) -> str:
@@ -271,6 +270,10 @@ def format_report(rep: dict) -> str:
         acc = (it.get("accuracy") or {}).get("seabed")
         if acc and "rmse" in acc:
             row += f"  {acc['rmse']:8.4f} / {acc.get('rmse_gsd', float('nan')):5.2f}     {acc['me']:+.4f}"
+        ro = it.get("reorient")
+        if ro:
+            row += f"  poses re-triangulated: {ro['tie_points']} tie points, rotation change RMS " \
+                   f"{ro['rotation_change_rms_deg']:.4f} deg, centres up to {ro['centre_change_max_m']:.4f} m"
         lines.append(row)
     lines.append(f"status: {rep['status']}")
     if rep.get("final_dsm"):

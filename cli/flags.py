@@ -53,6 +53,27 @@ def load_dsm_for(path: str, args: argparse.Namespace, origin=None):
     return load_dsm(path, origin=origin, max_cells=getattr(args, "max_cells", DEFAULT_MAX_CELLS))
 
 
+def add_checkpoints(p: argparse.ArgumentParser, required: bool = False) -> None:
+    p.add_argument("--checkpoints", required=required, metavar="CSV",
+                   help="check points: columns by their header in any order (id from Point/Name/Label/ID, x from "
+                        "X/Easting/E, y from Y/Northing/N, z from Z/Elevation/Altitude/H; other columns ignored): "
+                        "Emlid Reach CSV, Metashape marker exports, OpenDroneMap gcp_list.txt; comma, semicolon "
+                        "(decimal commas), tab or space separated; without a header id,x,y,z")
+    p.add_argument("--layout", choices=("auto", "xyz", "pnezd", "penzd"), default="auto",
+                   help="column order of a check point file without a header (default auto: id,x,y,z; pnezd: "
+                        "id,northing,easting,z; penzd: id,easting,northing,z); a file with a header is read by its "
+                        "column names, and a --layout given must agree with them")
+
+
+def say_notes(args: argparse.Namespace, notes: list[str]) -> None:
+    """What a reader noticed (which columns it used, a CRS line), on stderr unless --json."""
+    if not getattr(args, "json", False):
+        import sys
+
+        for note in notes:
+            print(f"bathywarp {args.verb}: note: {note}", file=sys.stderr)
+
+
 def add_water(p: argparse.ArgumentParser, required: bool = True) -> None:
     p.add_argument("--water-level", type=float, required=required, metavar="Z",
                    help="height of the water surface, in the block's coordinates")

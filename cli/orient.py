@@ -205,7 +205,7 @@ def _run_sfm(args: argparse.Namespace) -> dict:
         ro = reorient(block, tracks, args.water_level, n, pos, sig, adjust_settings)
         update_reconstruction(rec, ro, tracks)
         out["reorient"] = ro.summary
-    write_model(rec, args.out, block.origin, block.crs)
+    write_model(rec, args.out, block.origin, block.crs, oriented_by="sfm+refraction" if water else "sfm")
     if not args.json:
         print(_table(res, out.get("reorient")))
         print(f"written to {args.out}")

@@ -39,14 +39,15 @@ def _check_crs(a: Raster, b: Raster, what: str, path: str, allow: bool) -> None:
 
 def evaluate_all(dsms: list[str], run: str | None, checkpoints: str | None, reference: str | None,
                  reference_cloud: str | None, water_level: float, report: str | None,
-                 allow_crs_mismatch: bool = False, max_cells: int = DEFAULT_MAX_CELLS) -> dict:
+                 allow_crs_mismatch: bool = False, max_cells: int = DEFAULT_MAX_CELLS, layout: str = "auto") -> dict:
     if not (checkpoints or reference or reference_cloud):
         raise SettingsError("give at least one reference: --checkpoints, --reference or --reference-cloud")
     items = _dsm_list(dsms, run)
-    cps = read_checkpoints(checkpoints) if checkpoints else None
+    cps = read_checkpoints(checkpoints, layout=layout) if checkpoints else None
     ref = load_dsm(reference, max_cells=max_cells) if reference else None
     res: dict = {"water_level": water_level, "references": {"checkpoints": checkpoints, "raster": reference,
-                                                             "cloud": reference_cloud}, "dsms": {}}
+                                                             "cloud": reference_cloud}, "dsms": {},
+                          "notes": list(cps.notes) if cps is not None else []}
     rasters = {}
     for name, path in items:
         dsm = load_dsm(path, max_cells=max_cells)

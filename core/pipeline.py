@@ -8,7 +8,11 @@ external one, :func:`_external_dsm`), and the decision to go on
 (:mod:`.convergence`).
 
 ``direct`` mode skips the warp: iteration 1 is the refracted matching of the
-originals. ``dsm_source="external"`` stops after writing an iteration's photos
+originals. ``settings.reorient``: ``ba`` re-orients the photos through the water before
+iteration 0 (:func:`~.reorient.reoriented_block`, kept in OUT/reorient); ``retriangulate``
+orients each iteration's corrected photos afresh (:func:`~.reorient.retriangulate`, the
+poses kept in OUT/iter_kk/poses) and matches them with those poses; the next iteration
+warps the originals with them. ``dsm_source="external"`` stops after writing an iteration's photos
 with their cameras; ``resume_with`` brings the DSM the user built and goes on.
 """
 from __future__ import annotations
@@ -84,6 +88,8 @@ class _Run:
     reference: Raster | None
     z_range: tuple[float, float] | None = None
     grid: Raster | None = None
+    positions: dict | None = None       # camera positions (read_positions), the datum of any re-orientation
+    prior: tuple | None = None          # (M, 3) positions, (M,) sigmas in the local frame: retriangulate's datum
 
     def stage(self, k: int, label: str) -> Progress:
         total_steps = 1 + (1 if self.settings.mode == "direct" else self.settings.iterations)
@@ -107,12 +113,15 @@ class _Run:
 def run_correction(block: Block, out: str, settings: CorrectionSettings, provisional_dsm: Raster | str | None = None,
                    resume_with: Raster | str | None = None, reference: Raster | None = None,
                    progress: Progress | None = None, cancelled: CancelCheck | None = None,
-                   max_pixels: int = DEFAULT_MAX_PIXELS, max_cells: int = DEFAULT_MAX_CELLS) -> dict:
+                   max_pixels: int = DEFAULT_MAX_PIXELS, max_cells: int = DEFAULT_MAX_CELLS,
+                   positions: dict | None = None) -> dict:
     """Run (or resume) the loop; returns the report (also written to OUT/report.json).
 
     ``provisional_dsm`` and ``resume_with`` are DSMs in the block's frame, loaded by the
-    caller (a path is loaded here, for scripts). Nothing is written before
-    :func:`~.checks.validate` passes; one process at a time holds the run folder.
+    caller (a path is loaded here, for scripts). ``positions``: camera positions
+    (:func:`~.adjust.read_positions`, names relative to the photos folder), the datum of
+    ``settings.reorient`` (default: the block's own camera centres). Nothing is written
+    before :func:`~.checks.validate` passes; one process at a time holds the run folder.
     """
     validate(block, settings, {"--dsm": provisional_dsm if isinstance(provisional_dsm, str) else None,
                                "--resume-with": resume_with if isinstance(resume_with, str) else None},
@@ -124,14 +133,15 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
                        "--resume-with": resume_with.source if resume_with is not None else None})
     folder = RunFolder(out)
     with folder.lock():
-        fp = fingerprint(block, settings, provisional_dsm)
+        fp = fingerprint(block, settings, provisional_dsm, positions)
         check_or_record(folder, fp, settings)
         folder.clean()
         gsd = block.mean_gsd(settings.water_level)
         report: dict = {"settings": {**fp, "iterations": settings.iterations, "tolerance": _tolerance(settings, gsd)},
                         "gsd": gsd, "iterations": [], "status": "running", "notes": []}
         run = _Run(block, folder, settings, WaterSurface.horizontal(settings.water_level), report, progress,
-                   cancelled, reference)
+                   cancelled, reference, positions=positions)
+        _reorient_first(run)
         t_run = time.perf_counter()
         outcome = _iterate(run, _provisional(run, provisional_dsm), resume_with)
         if outcome is None:                                 # waiting for an external DSM
@@ -146,6 +156,81 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
         return report
 
 
+def _reorient_first(run: _Run) -> None:
+    """``ba``: the block re-oriented through the water (read back on a rerun); ``retriangulate``: the datum."""
+    from .reorient import reoriented_block
+
+    s = run.settings
+    if s.reorient == "ba":
+        check_cancel(run.cancelled, "the re-orientation")
+        photos = _photos_root(run.block)
+        if photos is None:
+            raise InputError(run.block.source, "--reorient needs the photos: load the block with its photos folder")
+        block, summary = reoriented_block(run.block, photos, run.folder.reoriented, s.water_level, s.ior,
+                                          run.positions, progress=run.stage(0, "re-orientation"),
+                                          cancelled=run.cancelled)
+        run.block = _same_photos(block, run.block, by_path=True)
+        run.report["reorient"] = summary if summary is not None else read_json(
+            os.path.join(run.folder.reoriented, "reorient.json"))
+    elif s.reorient == "retriangulate":
+        from .adjust import DEFAULT_POSITION_SIGMA, position_priors
+
+        run.prior = position_priors(run.block, run.positions) if run.positions else \
+            (run.block.centres.copy(), np.full(len(run.block.images), DEFAULT_POSITION_SIGMA))
+
+
+def _same_photos(block: Block, like: Block, by_path: bool = False) -> Block:
+    """``block``'s poses and cameras on ``like``'s photos (paths and relative names), image by image:
+    matched by name, or by photo file (``by_path``: a model whose names are the photos' paths)."""
+    def key(im: BlockImage) -> str:
+        return os.path.normcase(os.path.realpath(im.path)) if im.path else im.name
+    by_path = by_path and all(im.path for im in block.images) and all(im.path for im in like.images)
+    found = {key(im) if by_path else im.name: im for im in block.images}
+    mine = [found.get(key(im) if by_path else im.name) for im in like.images]
+    missing = [im.name for im, m in zip(like.images, mine) if m is None]
+    if missing:
+        raise InputError(block.source, f"the re-oriented model lacks {len(missing)} photo(s): {', '.join(missing[:5])}")
+    images = [BlockImage(im.name, m.camera_id, m.pose, im.path, im.rel) for im, m in zip(like.images, mine)]
+    return Block(block.cameras, images, block.origin, block.crs, block.source, list(like.notes))
+
+
+def _retriangulated(run: _Run, k: int, warped: Block, st: IterationStats) -> Block:
+    """Iteration ``k``'s corrected photos oriented afresh (kept in iter_kk/poses; read back when there):
+    the warped block with its new poses; the run's block takes them for the next iteration's warp."""
+    import shutil
+    import tempfile
+
+    from .io_colmap import is_colmap_model, read_colmap
+    from .reorient import retriangulate
+
+    f = run.folder
+    model = f.poses(k)
+    done = os.path.join(model, "retriangulate.json")
+    if not (is_colmap_model(model) and os.path.isfile(done)):
+        check_cancel(run.cancelled, f"iteration {k}'s re-triangulation")
+        work = tempfile.mkdtemp(prefix=".tmp-retri-", dir=f.iteration(k))
+        try:
+            block, summary = retriangulate(warped, f.images(k), work, run.settings.water_level, *run.prior,
+                                           progress=run.stage(k, "re-triangulation"), cancelled=run.cancelled)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+        write_colmap(block, model)
+        write_json(done, summary)
+    # Read back what was written, so fresh and resumed runs warp with the very same poses.
+    block = _same_photos(read_colmap(model), warped)
+    summary = read_json(done)
+    st.reorient = {k_: v for k_, v in summary.items() if k_ != "cameras"}
+    run.block = _same_photos(block, run.block)
+    return block
+
+
+def _poses_of(run: _Run, k: int) -> None:
+    """A finished iteration ``k`` of a retriangulating run: its poses become the run's block's."""
+    from .io_colmap import read_colmap
+
+    run.block = _same_photos(read_colmap(run.folder.poses(k)), run.block)
+
+
 def _tolerance(settings: CorrectionSettings, gsd: float) -> float:
     return settings.tolerance if settings.tolerance is not None else gsd
 
@@ -156,11 +241,14 @@ def _iterate(run: _Run, prev: Raster, resume_with: Raster | None) -> tuple[str, 
     tol = _tolerance(s, run.report["gsd"])
     last = 1 if s.mode == "direct" else s.iterations
     for k in range(1, last + 1):
+        finished = run.folder.is_finished(k)
         st = _iteration(run, k, prev, resume_with)
         if st is None:
             return None
         if isinstance(st, str):
             return "stopped", st
+        if finished and s.reorient == "retriangulate":
+            _poses_of(run, k)
         resume_with = None
         prev = run.finish_iteration(k, st.to_dict())
         diverged = divergence(run.report["iterations"]) if s.stop_on_divergence else None
@@ -234,6 +322,8 @@ def _iteration(run: _Run, k: int, prev: Raster, resume_with: Raster | None) -> I
     else:
         warped = _warp_iteration(run, k, prev, st)
         st.warp_seconds = round(time.perf_counter() - t0, 2)
+        if s.reorient == "retriangulate":
+            warped = _retriangulated(run, k, warped, st)
         new = _external_dsm(run, k, warped, st, resume_with) if s.dsm_source == "external" else \
             _matched(run, k, warped, prev, st)
         if new is None:

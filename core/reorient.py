@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pycolmap
@@ -34,6 +34,11 @@ from .twomedia import project_two_media
 MIN_SEABED, MIN_SEABED_SHARE = 10, 0.005
 #: The adjustment :func:`reorient` runs by default: SIFT tracks hold a few wrong matches.
 REORIENT_SETTINGS = AdjustSettings(refraction=True, loss="soft_l1", f_scale=3.0)
+#: The straight adjustment of :func:`retriangulate` (corrected photos see the seabed as if dry).
+RETRIANGULATE_SETTINGS = AdjustSettings(refraction=False, loss="soft_l1", f_scale=3.0)
+#: Where a model's poses came from, as ``bathywarp_georef.json`` records it: plain SfM (straight rays
+#: over the wet photos), SfM with the refraction-aware adjustment, or ``bathywarp reorient``.
+ORIENTED_BY = ("sfm", "sfm+refraction", "reorient")
 
 
 @dataclass(frozen=True)
@@ -136,8 +141,11 @@ def update_reconstruction(rec: pycolmap.Reconstruction, result: ReorientResult, 
 
 
 def write_model(rec: pycolmap.Reconstruction, path: str | os.PathLike[str], origin: ArrayLike = (0.0, 0.0, 0.0),
-                crs: str | None = None) -> None:
+                crs: str | None = None, oriented_by: str | None = None) -> None:
     """Write ``rec`` (binary) and its georeference (``bathywarp_georef.json``) as the folder ``path``.
+
+    ``oriented_by`` (:data:`ORIENTED_BY`) records where the poses came from, for
+    :func:`default_reorient`.
 
     The model is written complete beside ``path`` first; an old model there is moved
     aside, the new one renamed into place, and the old one removed only then (it
@@ -150,8 +158,12 @@ def write_model(rec: pycolmap.Reconstruction, path: str | os.PathLike[str], orig
     old = None
     try:
         rec.write(new)
-        write_json(os.path.join(new, GEOREF_FILE), {"origin": np.asarray(origin, np.float64).reshape(3).tolist(),
-                                                    "crs": crs})
+        meta = {"origin": np.asarray(origin, np.float64).reshape(3).tolist(), "crs": crs}
+        if oriented_by is not None:
+            if oriented_by not in ORIENTED_BY:
+                raise ValueError(f"oriented_by {oriented_by!r} is not one of {ORIENTED_BY}")
+            meta["oriented_by"] = oriented_by
+        write_json(os.path.join(new, GEOREF_FILE), meta)
         os.chmod(new, 0o777 & ~umask())
         if os.path.isdir(path):
             old = tempfile.mkdtemp(prefix=".colmap-", dir=parent)
@@ -199,7 +211,7 @@ def reorient_model(block: Block, photos: str, out: str, water_level: float, ior:
     pos, sig = position_priors(block, positions, position_sigma) if positions else (None, position_sigma)
     result = reorient(block, tracks, water_level, ior, pos, sig, settings, progress=progress)
     update_reconstruction(rec, result, tracks)
-    write_model(rec, out, block.origin, block.crs)
+    write_model(rec, out, block.origin, block.crs, oriented_by="reorient")
     return result, how
 
 
@@ -222,3 +234,60 @@ def reoriented_block(block: Block, photos: str, model: str, water_level: float, 
         summary = {**result.summary, "tie_points_from": how}
         write_json(os.path.join(model, "reorient.json"), summary)
     return load_cameras(model, photos), summary
+
+
+def oriented_by(block: Block) -> str | None:
+    """Where the block's poses came from (:data:`ORIENTED_BY`), when Bathywarp wrote its COLMAP model; else None."""
+    from .atomic import read_json
+
+    meta = os.path.join(block.source or "", GEOREF_FILE)
+    if not (block.source and os.path.isfile(meta)):
+        return None
+    try:
+        value = read_json(meta).get("oriented_by")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return value if value in ORIENTED_BY else None
+
+
+def default_reorient(block: Block) -> str:
+    """What ``correct --reorient auto`` does with these poses: ``ba`` for poses of plain SfM over the
+    wet photos (measured best: README, bench/accuracy.py ``--poses sfm``), ``none`` for poses
+    already adjusted through the water and for poses from anywhere else (used as given)."""
+    return "ba" if oriented_by(block) == "sfm" else "none"
+
+
+def retriangulate(block: Block, photos: str, work: str, water_level: float,
+                  positions: ArrayLike | None = None, position_sigma: ArrayLike = DEFAULT_POSITION_SIGMA,
+                  features: FeatureSettings = FeatureSettings(), settings: AdjustSettings = RETRIANGULATE_SETTINGS,
+                  progress: Progress | None = None, cancelled: CancelCheck | None = None) -> tuple[Block, dict]:
+    """Fresh tie points on corrected photos and a straight bundle adjustment of their poses.
+
+    Seed 000's proposal (§2.4.1) for the loop on estimated poses: ``block`` holds one
+    iteration's warped photos (refraction taken out with the last DSM) under the poses
+    that warped them; SIFT tie points are matched and triangulated on them with the
+    poses held (:func:`.tracks.triangulate_known`, scratch files in ``work``), and the
+    poses and points adjusted with straight rays, ``positions`` (M, 3, local frame;
+    default the block's own centres) as the datum. ``water_level`` only names each
+    point's class. Returns the block with the adjusted poses (the photos it was given)
+    and a summary with the per-camera changes.
+    """
+    say = progress or no_progress
+    _, tracks, named = triangulate_known(block, photos, work, features, progress=progress, cancelled=cancelled)
+    if len(tracks) < 3 * len(block.images):
+        raise InputError(photos, f"only {len(tracks)} tie points on the corrected photos of {len(block.images)} "
+                         "photos: too few to re-triangulate; use --reorient ba")
+    prior = block.centres if positions is None else np.asarray(positions, np.float64).reshape(-1, 3)
+    say(0, 1, f"straight adjustment on the corrected photos: {len(tracks)} tie points")
+    res = adjust(named, tracks.observations, water_level, None, positions=prior, position_sigma=position_sigma,
+                 settings=settings)
+    rot = rotation_error_deg([im.pose for im in block.images], res.poses)
+    move = np.linalg.norm(res.block.centres - block.centres, axis=1)
+    adjusted = block.with_images([replace(im, pose=new.pose) for im, new in zip(block.images, res.block.images)])
+    summary = {"tie_points": len(tracks), "observations": len(tracks.observations),
+               "rms_after_px": res.summary["rms_px"], "rotation_change_max_deg": float(rot.max()),
+               "rotation_change_rms_deg": float(np.sqrt(np.mean(rot ** 2))), "centre_change_max_m": float(move.max()),
+               "cameras": [{"name": im.name, "rotation_deg": float(r), "centre_m": float(m)}
+                           for im, r, m in zip(block.images, rot, move)]}
+    say(1, 1, f"re-triangulated: RMS {res.summary['rms_px']:.3f} px, largest rotation change {rot.max():.4f} deg")
+    return adjusted, summary

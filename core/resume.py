@@ -4,6 +4,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+
+import numpy as np
 from dataclasses import asdict
 
 from .atomic import read_json, write_json
@@ -15,8 +17,10 @@ from .runfolder import RunFolder
 from .settings import CorrectionSettings
 
 
-def fingerprint(block: Block, settings: CorrectionSettings, provisional: Raster | None) -> dict:
-    """What a resumed run must share with the run in the folder: content and real paths, not spellings."""
+def fingerprint(block: Block, settings: CorrectionSettings, provisional: Raster | None,
+                positions: dict | None = None) -> dict:
+    """What a resumed run must share with the run in the folder: content and real paths, not spellings
+    (and the camera positions a re-orientation holds to, by content)."""
     keep = asdict(settings)
     for k in ("iterations", "tolerance", "threads", "stop_on_divergence"):
         keep.pop(k)
@@ -26,6 +30,10 @@ def fingerprint(block: Block, settings: CorrectionSettings, provisional: Raster 
     keep["photos"] = sorted(real(im.path) for im in block.images if im.path)
     keep["provisional_dsm"] = None if provisional is None else (
         real(provisional.source) if provisional.source else "sha256:" + provisional.digest())
+    if positions:
+        h = hashlib.sha256(json.dumps(sorted((n, np.asarray(xyz, np.float64).tolist(), float(s)) for n, (xyz, s)
+                                             in positions.items()), allow_nan=True).encode())
+        keep["positions"] = h.hexdigest()[:32]
     return keep
 
 

@@ -87,6 +87,10 @@ class RunFolder:
     def warp_stats(self, k: int) -> str:
         return os.path.join(self.iteration(k), "warp")
 
+    def poses(self, k: int) -> str:
+        """--reorient retriangulate: the poses iteration ``k``'s corrected photos were oriented to (COLMAP)."""
+        return os.path.join(self.iteration(k), "poses")
+
     def colmap(self, k: int) -> str:
         return os.path.join(self.iteration(k), "colmap")
 

@@ -16,10 +16,13 @@ from .refraction import check_ior
 from .surface import WaterSurface
 
 MODES = ("paper", "snell", "direct")
+#: How the loop treats the poses: as given; re-oriented through the water once (the refraction-aware
+#: bundle adjustment) before iteration 1; or re-triangulated on each iteration's corrected photos.
+REORIENT_MODES = ("none", "ba", "retriangulate")
 
 #: Every default of the correction, shared by the settings, the CLI and the add-on.
 DEFAULTS = {"mode": "snell", "iterations": 4, "step": 16, "dsm_source": "embedded", "jpeg_quality": 95,
-            "relaxation": 1.0, "stop_on_divergence": True}
+            "relaxation": 1.0, "stop_on_divergence": True, "reorient": "none"}
 
 
 @dataclass(frozen=True)
@@ -38,6 +41,7 @@ class CorrectionSettings:
     relaxation: float = DEFAULTS["relaxation"]             # 1: the paper's plain iteration; > 1 over-relaxes the seabed update
     stop_on_divergence: bool = DEFAULTS["stop_on_divergence"]   # stop when the loop runs away (convergence.py)
     match: MatchSettings = field(default_factory=MatchSettings)  # the dense matcher's settings, recorded too
+    reorient: str = DEFAULTS["reorient"]                    # REORIENT_MODES: what the loop does with the poses
 
     def check(self) -> None:
         """Every setting on its own, before any work (the block-dependent checks: :func:`validate`)."""
@@ -55,6 +59,11 @@ class CorrectionSettings:
             raise SettingsError(f"relaxation {self.relaxation} must be between 0.5 and 2")
         if self.dsm_source == "external" and self.mode == "direct":
             raise SettingsError("direct mode matches the photos itself: it needs the embedded DSM source")
+        if self.reorient not in REORIENT_MODES:
+            raise SettingsError(f"reorient must be one of {', '.join(REORIENT_MODES)}, got {self.reorient!r}")
+        if self.reorient == "retriangulate" and (self.mode == "direct" or self.dsm_source == "external"):
+            raise SettingsError("--reorient retriangulate orients each iteration's corrected photos: it needs the "
+                                "paper or snell mode and the embedded DSM source")
         if self.cell is not None and not (np.isfinite(self.cell) and self.cell > 0):
             raise SettingsError(f"--cell {self.cell} must be a positive number of metres")
         if self.z_range is not None and not (np.all(np.isfinite(self.z_range)) and self.z_range[0] < self.z_range[1]):

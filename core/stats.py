@@ -75,6 +75,7 @@ class IterationStats:
     seconds: float | None = None
     warp_seconds: float | None = None
     dsm_seconds: float | None = None
+    reorient: dict[str, Any] | None = None     # --reorient retriangulate: the fresh orientation's summary
 
     def to_dict(self) -> dict:
         out = {}

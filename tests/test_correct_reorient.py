@@ -61,7 +61,7 @@ def _correct(run_cli, root, out, *more):
 
 def test_reorient_ba_repairs_the_poses_before_the_loop(plain, tmp_path, run_cli, capsys):
     root, truth = plain
-    as_given, acc_given = _correct(run_cli, root, tmp_path / "given")
+    as_given, acc_given = _correct(run_cli, root, tmp_path / "given", "--reorient", "none")
     ba, acc_ba = _correct(run_cli, root, tmp_path / "ba", "--reorient", "ba", "--positions", str(root / "positions.csv"))
     model = os.path.join(tmp_path, "ba", "reorient")
     before = pose_errors([im.pose for im in read_colmap(str(root / "plain")).images],
@@ -80,5 +80,47 @@ def test_reorient_ba_repairs_the_poses_before_the_loop(plain, tmp_path, run_cli,
     assert acc_again == acc_ba                                   # the rerun reads the kept model: same poses, resumed
     code, _, err = run_cli("correct", "--images", str(root / "wet"), "--cameras", str(root / "plain"), "--water-level",
                            "0", "--ior", str(N), "--mode", "snell", "--iterations", "2", "--tolerance", "0",
-                           "--z-range", "-6.5", "3.5", "--out", str(tmp_path / "ba"))
-    assert code == 2 and "other settings" in err                 # the same folder without --reorient is refused
+                           "--z-range", "-6.5", "3.5", "--reorient", "none", "--out", str(tmp_path / "ba"))
+    assert code == 2 and "other settings" in err                 # the same folder without the re-orientation is refused
+
+
+def test_auto_reorients_plain_sfm_poses_and_leaves_adjusted_ones(plain, tmp_path, run_cli):
+    from bathywarp.core.loaders import load_cameras
+    from bathywarp.core.reorient import default_reorient, oriented_by
+
+    root, _ = plain
+    block = load_cameras(str(root / "plain"), str(root / "wet"))
+    assert oriented_by(block) == "sfm" and default_reorient(block) == "ba"
+    rep, _ = _correct(run_cli, root, tmp_path / "auto", "--iterations", "1")
+    assert rep["settings"]["reorient"] == "ba" and rep["reorient"]["seabed_points"] > 0
+    adjusted = load_cameras(str(tmp_path / "auto" / "reorient"), str(root / "wet"))
+    assert oriented_by(adjusted) == "reorient" and default_reorient(adjusted) == "none"
+    code, _, err = run_cli("correct", "--images", str(root / "wet"), "--cameras", str(tmp_path / "auto" / "reorient"),
+                           "--water-level", "0", "--ior", str(N), "--positions", str(root / "positions.csv"),
+                           "--out", str(tmp_path / "refused"))
+    assert code == 2 and "--positions" in err and "auto chose none" in err
+
+
+def test_reorient_retriangulate_orients_each_iterations_corrected_photos(plain, tmp_path, run_cli, capsys):
+    root, truth = plain
+    out = tmp_path / "retri"
+    rep, acc = _correct(run_cli, root, out, "--reorient", "retriangulate", "--positions", str(root / "positions.csv"))
+    plain_err = pose_errors([im.pose for im in read_colmap(str(root / "plain")).images],
+                            [truth[im.name] for im in read_colmap(str(root / "plain")).images])
+    errs = []
+    for k in (1, 2):
+        model = read_colmap(str(out / f"iter_{k:02d}" / "poses"))
+        errs.append(pose_errors([im.pose for im in model.images], [truth[im.name] for im in model.images]))
+        assert rep["iterations"][k]["reorient"]["tie_points"] > 100
+    with capsys.disabled():
+        print(f"retriangulate: plain {plain_err['rotation_rms_deg']:.4f} deg -> "
+              + ", ".join(f"{e['rotation_rms_deg']:.4f} deg / {e['centre_rms_m']:.4f} m" for e in errs)
+              + f"; seabed {acc['rmse_gsd']:.2f} GSD")
+    assert errs[0]["rotation_rms_deg"] != plain_err["rotation_rms_deg"]   # the poses did move
+    again, acc_again = _correct(run_cli, root, out, "--reorient", "retriangulate", "--positions",
+                                str(root / "positions.csv"))
+    assert acc_again == acc                                      # resumed from the kept poses
+    (out / "iter_02" / "stats.json").unlink()                    # an interrupted iteration 2: redone on iteration 1's poses
+    redo, acc_redo = _correct(run_cli, root, out, "--reorient", "retriangulate", "--positions",
+                              str(root / "positions.csv"))
+    assert acc_redo == acc
