@@ -48,6 +48,8 @@ def _add_feature_flags(p: argparse.ArgumentParser) -> None:
                         "(default auto: exhaustive up to 40 photos)")
     g.add_argument("--neighbours", type=int, default=20, metavar="K", help="neighbours in spatial matching (20)")
     g.add_argument("--max-features", type=int, default=8192, metavar="N", help="SIFT features per photo (8192)")
+    g.add_argument("--feature-size", type=int, default=3200, metavar="PX",
+                   help="photos are scaled to this long side for SIFT (default 3200: a 20 MP photo at about 7 MP)")
     g.add_argument("--threads", type=int, default=-1, metavar="N", help="threads (default: all cores)")
     g.add_argument("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS, metavar="N",
                    help=f"most pixels a photo may have, read from its header (default {DEFAULT_MAX_PIXELS:,})")
@@ -138,7 +140,7 @@ def _features(args: argparse.Namespace):
     from ..core.tracks import FeatureSettings
 
     return FeatureSettings(matching=args.matching, neighbours=args.neighbours, max_features=args.max_features,
-                           threads=args.threads)
+                           max_image_size=args.feature_size, threads=args.threads)
 
 
 def _adjust_settings(args: argparse.Namespace, self_calibrated: bool):

@@ -19,6 +19,7 @@ folder, in the block's coordinates (the model's world frame).
 from __future__ import annotations
 
 import os
+import time
 from itertools import combinations
 from math import comb
 from dataclasses import dataclass, field
@@ -260,14 +261,28 @@ def run_sfm(photos: str, positions: dict[str, tuple[NDArray[np.float64], float]]
     total = len(names) + 3
     database = os.path.join(work, "database.db")
     xyz = {k: v[0] for k, v in positions.items()}
+    seconds, clock = {}, time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        seconds[stage], clock = round(now - clock, 2), now
     with pycolmap_quiet():
         say(0, total, f"SIFT features of {len(names)} photos")
         extract(database, photos, names, calibration, settings.features, cancelled, model=settings.camera_model)
+        lap("features")
         say(1, total, "matching")
         how = match(database, xyz, settings.features, cancelled)
+        lap("matching")
+        db = pycolmap.Database.open(database)
+        try:
+            pairs = {"matched": int(db.num_matched_image_pairs()), "verified": int(db.num_verified_image_pairs())}
+        finally:
+            db.close()
         say(2, total, "incremental mapping")
         models = _map(database, photos, work, calibration is not None, settings, cancelled,
                       lambda k: say(min(2 + k, total - 1), total, f"mapping: {k} more photo(s) registered"))
+        lap("mapping")
     rec = max(models, key=lambda r: (r.num_reg_images(), r.num_points3D()))
     registered = {im.name for im in rec.images.values() if im.has_pose}
     unregistered = [n for n in names if n not in registered]
@@ -286,13 +301,14 @@ def run_sfm(photos: str, positions: dict[str, tuple[NDArray[np.float64], float]]
                                                   if k in sim.summary()["outliers"]))
     block = _block_of(rec, work, photos)
     block.notes.extend(notes)
+    lap("georeference")
     say(total, total, "georeferenced")
     summary = {"photos": len(names), "registered": len(registered), "models": len(models), "matching": how,
-               "points": rec.num_points3D(), "mean_track_length": rec.compute_mean_track_length(),
+               "pairs": pairs, "points": rec.num_points3D(), "mean_track_length": rec.compute_mean_track_length(),
                "mean_reprojection_error_px": rec.compute_mean_reprojection_error(),
                "calibration": "fixed" if calibration is not None else "self-calibrated",
                "cameras": {int(c): [float(v) for v in cam.params] for c, cam in rec.cameras.items()},
-               "similarity": sim.summary(), "unregistered": unregistered, "notes": notes}
+               "similarity": sim.summary(), "unregistered": unregistered, "notes": notes, "seconds": seconds}
     return SfmResult(rec, block, sim, unregistered, notes, summary)
 
 

@@ -45,12 +45,15 @@ T = TypeVar("T")
 class FeatureSettings:
     """SIFT and matching: ``matching`` "auto" (exhaustive up to ``exhaustive_max`` photos, spatial
     above), "exhaustive" or "spatial" (each photo with its ``neighbours`` nearest by position);
-    ``max_features`` per photo; ``threads`` (-1: all cores); ``seed``: pycolmap's random seed."""
+    ``max_features`` per photo; ``max_image_size``: photos are scaled down to this many pixels on
+    their long side for SIFT (pycolmap's default, 3200: a 20 MP photo is matched at about 7 MP);
+    ``threads`` (-1: all cores); ``seed``: pycolmap's random seed."""
 
     matching: str = "auto"
     exhaustive_max: int = 40
     neighbours: int = 20
     max_features: int = 8192
+    max_image_size: int = 3200
     threads: int = -1
     seed: int = 1
 
@@ -59,6 +62,8 @@ class FeatureSettings:
             raise SettingsError(f"matching {self.matching!r} is not auto, exhaustive or spatial")
         if self.exhaustive_max < 2 or self.neighbours < 1 or self.max_features < 64:
             raise SettingsError("exhaustive_max >= 2, neighbours >= 1 and max_features >= 64 are needed")
+        if self.max_image_size < 320:
+            raise SettingsError(f"the feature image size {self.max_image_size} px is too small: 320 px or more")
 
 
 @dataclass(frozen=True)
@@ -219,6 +224,7 @@ def extract(database: str, folder: str, names: list[str], camera: Camera | None,
     options = pycolmap.FeatureExtractionOptions()
     options.num_threads = settings.threads
     options.sift.max_num_features = settings.max_features
+    options.max_image_size = settings.max_image_size
     cancellable(lambda: pycolmap.extract_features(
         database, folder, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
         extraction_options=options, device=pycolmap.Device.cpu), cancelled, "feature extraction")
