@@ -1,19 +1,53 @@
-"""GeoTIFF DSMs through tifffile: float32 / float64 / int16, nodata, EPSG.
+"""GeoTIFF DSMs through tifffile + imagecodecs: any common compression, nodata, EPSG, one band.
 
-Read: ModelPixelScale + ModelTiepoint or ModelTransformation (north-up only),
-GDAL_NODATA, the EPSG code from ProjectedCSTypeGeoKey / GeographicTypeGeoKey, and
-RasterPixelIsArea / RasterPixelIsPoint (a point raster is shifted by half a cell
-so that :class:`~bathywarp.core.raster.Raster` is always pixel-is-area).
+Library: tifffile (pure Python, already the writer and already bundled) with imagecodecs
+(its codecs) rather than rasterio (GDAL). Both decode every compression a DSM comes
+with; what decided it is what the Blender extension has to ship, one zip per platform
+holding a wheel for each Blender Python (3.11 for 4.2-5.0, 3.13 for 5.1 and 5.2).
+imagecodecs 2026.1.14 is one ``cp311-abi3`` wheel per platform that serves both Pythons
+and works with numpy 1.26 and 2.x: 24.7 MB (manylinux x86_64), 21.5 MB (win_amd64),
+10.7 MB (macOS arm64). rasterio 1.4.4 has a wheel per Python, so two per zip, each
+about as large as all of imagecodecs: 35.9 + 35.6 MB (manylinux x86_64), 25.7 + 25.7 MB
+(win_amd64), 21.1 + 21.1 MB (macOS arm64), plus seven pure dependencies (0.5 MB), and it
+would bring a second PROJ beside pyproj's. The core needs pixels and GeoKeys only (CRS
+handling is pyproj's), which tifffile gives. (imagecodecs 2026.3.6, the newest, asks for
+numpy >= 2 and so cannot serve Blender 4.2-5.0.)
+
+Read:
+- compressions: none, LZW, DEFLATE (8 and 32946), ZSTD, JPEG, PackBits, LZMA, WebP, LERC
+  ..., with horizontal (2) and floating-point (3) predictors; strips or tiles, either byte
+  order, classic TIFF or BigTIFF. A compression that cannot be decoded is refused by name.
+- COGs and files with overviews: the full-resolution image is read (the first IFD that is
+  neither a reduced-resolution image nor a mask); a GDAL internal mask of that size marks
+  cells as no data where it is 0.
+- georeference: ModelPixelScale + one ModelTiepoint, or ModelTransformation; north-up or
+  south-up (flipped here: :class:`~bathywarp.core.raster.Raster` is north-up, rows run
+  south), east-west mirrored (flipped too); rotated or sheared transforms and several tie
+  points (ground control points) are refused, naming the file. RasterPixelIsPoint is
+  shifted by half a cell (a Raster is pixel-is-area).
+- GDAL_NODATA compared in the raster's own sample type: the text is parsed, cast to the
+  dtype (float32 -3.4e+38 is the float32 -3.3999999521e+38 the file holds) and compared
+  there; NaN and +-inf nodata too. A value the dtype cannot hold is ignored, with a note.
+- the EPSG code from ProjectedCSTypeGeoKey / GeographicTypeGeoKey.
+- several bands: ``band`` (1-based, default 1); a note says how many there were.
+What the reader noticed (bands, south-up, masks, lossy JPEG, ignored nodata) is in
+``Raster.notes``.
+
 Write: pixel-is-area, ModelPixelScale + ModelTiepoint, GDAL_NODATA, EPSG GeoKeys,
-atomically (a temporary file renamed over the target).
+DEFLATE, atomically (a temporary file renamed over the target).
 """
 from __future__ import annotations
 
+import contextlib
+import logging
+import math
 import os
 import re
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import tifffile
+from tifffile import TIFF
 
 from .atomic import atomic_path
 from .errors import InputError, SettingsError
@@ -23,6 +57,11 @@ from .raster import Raster
 _TAG_SCALE, _TAG_TIEPOINT, _TAG_TRANSFORM, _TAG_GEOKEYS, _TAG_NODATA = 33550, 33922, 34264, 34735, 42113
 _KEY_MODEL, _KEY_RASTER, _KEY_GEOGRAPHIC, _KEY_PROJECTED, _KEY_VERTICAL = 1024, 1025, 2048, 3072, 4096
 _PIXEL_IS_AREA, _PIXEL_IS_POINT = 1, 2
+_USER_DEFINED = 32767
+_JPEG = {6, 7, 33007, 34892}
+_LOSSY = _JPEG | {34887, 50001, 34712, 33003, 33005}   # JPEG, LERC, WebP, JPEG 2000 (lossy modes)
+_SUBFILE_REDUCED, _SUBFILE_MASK = 1, 4
+_MAX_PAGES = 256               # IFDs looked through for the full-resolution image and its mask
 _DTYPES = {"float32": np.float32, "float64": np.float64, "int16": np.int16}
 
 
@@ -33,10 +72,10 @@ def _geokeys(tags: dict) -> dict[int, int]:
         return {}
     vals = [int(v) for v in raw]
     keys = {}
-    for i in range(vals[3]):
-        key, loc, _count, value = vals[4 + 4 * i: 8 + 4 * i]
-        if loc == 0:
-            keys[key] = value
+    for i in range(vals[3] if len(vals) >= 4 else 0):
+        entry = vals[4 + 4 * i: 8 + 4 * i]
+        if len(entry) == 4 and entry[1] == 0:
+            keys[entry[0]] = entry[3]
     return keys
 
 
@@ -48,95 +87,271 @@ def epsg_of(crs: str | None) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELLS) -> Raster:
-    """Read band 1 of a GeoTIFF as a :class:`Raster`; raise naming the file on any problem.
+def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELLS,
+                 band: int | None = None) -> Raster:
+    """Read one band (``band``, 1-based; default 1) of a GeoTIFF as a north-up :class:`Raster`.
 
-    The size declared in the header is checked against ``max_cells`` before anything
-    is decoded; of a multi-band file only band 1 is kept, read strip by strip.
+    Raises :class:`InputError` naming the file on any problem. The size declared in the
+    header and the georeference are checked before anything is decoded (``max_cells``),
+    and of a band-interleaved file only the strips or tiles of the band are decoded.
+    ``Raster.notes`` says what was noticed on the way.
     """
     path = os.fspath(path)
+    if band is not None and (isinstance(band, bool) or not isinstance(band, (int, np.integer)) or band < 1):
+        raise SettingsError(f"band must be a whole number from 1, got {band!r}")
     if not os.path.isfile(path):
         raise InputError(path, "GeoTIFF does not exist")
+    notes: list[str] = []
     try:
-        with tifffile.TiffFile(path) as tif:
-            page = tif.pages[0]
+        with _quiet_nodata_parse(), tifffile.TiffFile(path) as tif:
+            page, mask_page = _full_resolution(path, tif, notes)
             tags = {t.code: t.value for t in page.tags.values()}
-            data = _band1(path, page, max_cells)
-    except InputError:
+            keys = _geokeys(tags)
+            gt = _geotransform(path, tags, keys, page.shaped[2:4])
+            _check_codec(path, page)
+            if page.dtype is None or np.dtype(page.dtype).kind not in "fiu":
+                raise InputError(path, f"unsupported sample type {page.dtype} (bits {page.bitspersample}, "
+                                       f"format {page.sampleformat}): a DSM needs integers or floats")
+            dtype = np.dtype(page.dtype)
+            nodata = _nodata(path, tags.get(_TAG_NODATA), dtype, notes)
+            data = _read_band(path, page, band or 1, max_cells, notes, given=band is not None,
+                              fill=0 if nodata is None else nodata)   # what GDAL puts in an empty tile
+            mask = _mask(path, mask_page, data.shape, notes)
+    except (InputError, SettingsError):
         raise
     except Exception as exc:  # tifffile raises many types on damaged files
         raise InputError(path, f"not a readable TIFF (truncated or damaged: {exc})") from None
-    if data.dtype.kind not in "fiu":
-        raise InputError(path, f"unsupported sample type {data.dtype}")
-    keys = _geokeys(tags)
-    raster_type = keys.get(_KEY_RASTER, _PIXEL_IS_AREA)
-    rows, cols = data.shape
+    if page.compression in _LOSSY:
+        notes.append(f"{tifffile.COMPRESSION(page.compression).name} compression is lossy: heights are approximate")
+    invalid = np.zeros(data.shape, dtype=bool)
+    if nodata is not None:
+        invalid = np.isnan(data) if math.isnan(nodata) else data == dtype.type(nodata)
+    if mask is not None:
+        invalid |= mask
+    values = data.astype(np.float64)
+    values[invalid] = np.nan
+    infinite = np.isinf(values)
+    if infinite.any():
+        if nodata is None:
+            raise InputError(path, f"{int(infinite.sum())} cells are infinite and no nodata value is declared")
+        notes.append(f"{int(infinite.sum())} infinite cells read as no data")
+        values[infinite] = np.nan
+    if not np.isfinite(values).any():
+        raise InputError(path, "raster has no valid cell (all nodata)")
+    values, x0, y0, dx, dy = _north_up(values, gt, notes)
+    crs = _crs(keys, notes)
+    keep = nodata if nodata is not None and not math.isinf(nodata) else None
+    return Raster(values, x0, y0, dx, dy, crs=crs, nodata=keep, notes=tuple(notes))
+
+
+class _NodataParseFilter(logging.Filter):
+    """Drops tifffile's warning about a GDAL_NODATA it cannot cast (e.g. float32 -3.4e+38): parsed here."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "parsing GDAL_NODATA tag" not in record.getMessage()
+
+
+@contextlib.contextmanager
+def _quiet_nodata_parse():
+    log, quiet = logging.getLogger("tifffile"), _NodataParseFilter()
+    log.addFilter(quiet)
+    try:
+        yield
+    finally:
+        log.removeFilter(quiet)
+
+
+def _full_resolution(path: str, tif: tifffile.TiffFile, notes: list[str]):
+    """The first IFD that is neither an overview nor a mask, and its GDAL internal mask (or None)."""
+    image = mask = None
+    full = overviews = 0
+    for i in range(min(len(tif.pages), _MAX_PAGES)):
+        page = tif.pages[i]
+        sub = int(page.subfiletype or 0)
+        if sub & _SUBFILE_REDUCED:
+            overviews += not sub & _SUBFILE_MASK
+        elif sub & _SUBFILE_MASK:
+            mask = page if image is not None and mask is None else mask
+        else:
+            full += 1
+            image = page if image is None else image
+    if image is None:
+        raise InputError(path, "TIFF holds no full-resolution image (only overviews or masks)")
+    if full > 1:
+        notes.append(f"the file holds {full} full-resolution images; the first was read")
+    if overviews:
+        notes.append(f"full-resolution image read ({overviews} overview{'s' if overviews > 1 else ''} left aside)")
+    return image, mask
+
+
+def _geotransform(path: str, tags: dict, keys: dict[int, int], shape: tuple[int, int]) -> tuple[float, ...]:
+    """GDAL-style (x0, a, b, y0, d, e), pixel-is-area: x = x0 + a*col + b*row, y = y0 + d*col + e*row.
+
+    Refused when rotated or sheared, or when a pixel size is zero (``shape``: rows, cols).
+    """
     if _TAG_TRANSFORM in tags:
-        m = np.asarray(tags[_TAG_TRANSFORM], dtype=np.float64).reshape(4, 4)
-        if abs(m[0, 1]) > 1e-12 * abs(m[0, 0]) or abs(m[1, 0]) > 1e-12 * abs(m[1, 1]):
-            raise InputError(path, "rotated georeference (ModelTransformation with rotation) is not supported")
-        dx, dy, x0, y0 = m[0, 0], -m[1, 1], m[0, 3], m[1, 3]
-    elif _TAG_SCALE in tags and _TAG_TIEPOINT in tags:
-        sx, sy = (float(v) for v in list(tags[_TAG_SCALE])[:2])
+        m = np.asarray(tags[_TAG_TRANSFORM], dtype=np.float64)
+        if m.size != 16:
+            raise InputError(path, f"ModelTransformation has {m.size} values, expected 16")
+        m = m.reshape(4, 4)
+        gt = [m[0, 3], m[0, 0], m[0, 1], m[1, 3], m[1, 0], m[1, 1]]
+    elif _TAG_TIEPOINT in tags:
         tp = [float(v) for v in tags[_TAG_TIEPOINT]]
         if len(tp) < 6:
             raise InputError(path, "ModelTiepoint has fewer than 6 values")
         if len(tp) > 6:
-            raise InputError(path, "several tie points (a warped raster) are not supported")
+            raise InputError(path, f"{len(tp) // 6} tie points (ground control points, a raster still to be "
+                                   "warped) are not supported: warp it north-up first (e.g. gdalwarp)")
+        if _TAG_SCALE not in tags:
+            raise InputError(path, "a tie point without ModelPixelScale (a ground control point) is not a "
+                                   "georeference: warp it north-up first (e.g. gdalwarp)")
+        sx, sy = (float(v) for v in list(tags[_TAG_SCALE])[:2])
         i, j, x, y = tp[0], tp[1], tp[3], tp[4]
-        dx, dy = sx, sy
-        x0, y0 = x - i * sx, y + j * sy
+        gt = [x - i * sx, sx, 0.0, y + j * sy, 0.0, -sy]
     else:
         raise InputError(path, "TIFF is not georeferenced (no ModelPixelScale+ModelTiepoint or ModelTransformation)")
-    if raster_type == _PIXEL_IS_POINT:
-        x0, y0 = x0 - 0.5 * dx, y0 + 0.5 * dy
-    if dx <= 0:
-        raise InputError(path, f"pixel width {dx} is not positive")
-    if dy < 0:  # south-up raster: flip to north-up
-        data, dy, y0 = data[::-1], -dy, y0 - rows * (-dy)
-    if dy == 0:
-        raise InputError(path, "pixel height is zero")
-    nodata = None
-    if _TAG_NODATA in tags:
-        text = str(tags[_TAG_NODATA]).strip().strip("\x00")
+    if keys.get(_KEY_RASTER, _PIXEL_IS_AREA) == _PIXEL_IS_POINT:  # the georeference names cell centres
+        gt[0] -= 0.5 * (gt[1] + gt[2])
+        gt[3] -= 0.5 * (gt[4] + gt[5])
+    if not all(math.isfinite(v) for v in gt):
+        raise InputError(path, f"georeference is not finite: {gt}")
+    _, a, b, _, d, e = gt
+    rows, cols = shape
+    # A rotation term that moves the far edge by under a thousandth of a cell is rounding, not rotation.
+    if abs(b) * rows > 1e-3 * abs(a) or abs(d) * cols > 1e-3 * abs(e):
+        raise InputError(path, f"rotated or sheared georeference (pixel-to-map terms x/row {b:.6g}, y/col {d:.6g} "
+                               f"beside pixel size {a:.6g} x {e:.6g}) is not supported: resample it north-up "
+                               "first (e.g. gdalwarp)")
+    if a == 0 or e == 0:
+        raise InputError(path, f"pixel size {a:g} x {e:g} is zero")
+    return tuple(float(v) for v in gt)
+
+
+def _north_up(values: np.ndarray, gt: tuple[float, ...], notes: list[str]):
+    """``values`` and (x0, y0, dx, dy) north-up: south-up rows and mirrored columns flipped."""
+    x0, a, _b, y0, _d, e = gt
+    rows, cols = values.shape
+    if a < 0:
+        values, x0, a = values[:, ::-1], x0 + cols * a, -a
+        notes.append("east-west mirrored raster (columns run west): flipped")
+    if e > 0:
+        values, y0, e = values[::-1], y0 + rows * e, -e
+        notes.append("south-up raster (rows run north): flipped to north-up")
+    return values, x0, y0, a, -e
+
+
+def _check_codec(path: str, page: tifffile.TiffPage) -> None:
+    """Refuse, by name, a compression or predictor this installation cannot decode."""
+    for table, code, what in ((TIFF.DECOMPRESSORS, page.compression, "compression"),
+                              (TIFF.PREDICTORS, page.predictor, "predictor")):
         try:
-            nodata = float(text)
-        except ValueError:
-            raise InputError(path, f"GDAL_NODATA {text!r} is not a number") from None
-    values = data.astype(np.float64)
-    if nodata is not None and np.isfinite(nodata):
-        values[values == nodata] = np.nan
-    elif data.dtype.kind == "f" and np.isinf(values).any():
-        raise InputError(path, f"{int(np.isinf(values).sum())} cells are infinite and no nodata value is declared")
-    code = keys.get(_KEY_PROJECTED) or keys.get(_KEY_GEOGRAPHIC)
-    crs = f"EPSG:{code}" if code and code != 32767 else None
-    if not np.isfinite(values).any():
-        raise InputError(path, "raster has no valid cell (all nodata)")
-    return Raster(values, x0, y0, dx, dy, crs=crs, nodata=nodata)
+            table[code]
+        except KeyError as exc:
+            name = getattr(code, "name", None)
+            if name is None:
+                raise InputError(path, f"unknown TIFF {what} {int(code)}: cannot be decoded") from None
+            why = exc.args[0] if exc.args else "no decoder"
+            raise InputError(path, f"TIFF {what} {name} ({int(code)}) cannot be decoded here: {why}") from None
 
 
-def _band1(path: str, page: tifffile.TiffPage, max_cells: int) -> np.ndarray:
-    """Band 1 of ``page`` as a (rows, cols) array, refused before decoding when over ``max_cells``."""
+def _nodata(path: str, raw, dtype: np.dtype, notes: list[str]) -> float | None:
+    """GDAL_NODATA as the value the raster's dtype holds (float), or None when absent or impossible."""
+    if raw is None:
+        return None
+    text = (raw.decode("latin-1") if isinstance(raw, bytes) else str(raw)).strip().strip("\x00").strip()
+    if not text:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise InputError(path, f"GDAL_NODATA {text!r} is not a number") from None
+    if dtype.kind == "f":
+        if math.isnan(value) or math.isinf(value):
+            return value
+        top = float(np.finfo(dtype).max)
+        if abs(value) > top:
+            if abs(value) <= top * (1 + 1e-6):  # written from the dtype's max and rounded up in the text
+                return math.copysign(top, value)
+            notes.append(f"GDAL_NODATA {text} is outside the {dtype.name} range: ignored")
+            return None
+        return float(dtype.type(value))
+    info = np.iinfo(dtype)
+    if not math.isfinite(value) or value != math.floor(value) or not info.min <= value <= info.max:
+        notes.append(f"GDAL_NODATA {text} is not a {dtype.name} value: ignored")
+        return None
+    return float(int(value))
+
+
+def _read_band(path: str, page: tifffile.TiffPage, band: int, max_cells: int, notes: list[str], given: bool,
+               fill: float) -> np.ndarray:
+    """Band ``band`` of ``page`` as (rows, cols), refused before decoding when over ``max_cells``."""
     separate, depth, rows, cols, contig = page.shaped
     check_cells(path, cols, rows, max_cells, "raster")
     if depth != 1:
-        raise InputError(path, f"expected a single-band raster, got shape {page.shape}")
-    if separate * contig == 1:
-        return page.asarray().reshape(rows, cols)
-    chunk = page.chunks
-    check_cells(path, chunk[1] if len(chunk) > 1 else cols, chunk[0], max_cells, "one strip or tile",
-                bands=contig)
-    out = np.empty((rows, cols), dtype=page.dtype)
+        raise InputError(path, f"a volume of {depth} image planes is not a DSM")
+    bands = separate * contig
+    if band > bands:
+        raise InputError(path, f"band {band} asked for, but the file has {bands} band{'s' if bands > 1 else ''}")
+    if bands > 1:
+        kind = tifffile.PHOTOMETRIC(page.photometric).name if page.photometric in (2, 6) else None
+        text = f"{bands} bands{f' ({kind} image: an orthophoto rather than a DSM?)' if kind else ''}: band {band} read"
+        notes.append(text if given else text + " (choose another with --band)")
+    if contig > 1:
+        chunk = page.chunks
+        check_cells(path, chunk[1] if len(chunk) > 1 else cols, chunk[0], max_cells, "one strip or tile",
+                    bands=contig)
+    return _segments(page, band, np.full((rows, cols), fill, dtype=page.dtype))
 
-    def keep_band1(decoded: tuple) -> None:
-        segment, (s, _d, y, x, _c), shape = decoded
-        if s == 0:
-            out[y:y + shape[1], x:x + shape[2]] = (page.nodata if segment is None
-                                                    else segment[0, :rows - y, :cols - x, 0])
 
-    for _ in page.segments(func=keep_band1, sort=True):
-        pass
+def _segments(page: tifffile.TiffPage, band: int, out: np.ndarray) -> np.ndarray:
+    """Decode into ``out`` the strips or tiles of ``page`` that hold ``band``, one at a time (empty ones: left)."""
+    separate, _depth, rows, cols, contig = page.shaped
+    per_plane = len(page.dataoffsets) // separate
+    wanted = list(range((band - 1) * per_plane, band * per_plane) if separate > 1 else range(len(page.dataoffsets)))
+    sample = band - 1 if contig > 1 else 0
+    decodeargs = {"_fullsize": page.is_tiled}
+    if page.compression in _JPEG:
+        decodeargs.update(jpegtables=page.jpegtables, jpegheader=page.jpegheader)
+    offsets = [page.dataoffsets[i] for i in wanted]
+    counts = [page.databytecounts[i] for i in wanted]
+
+    def decode(item: tuple) -> None:
+        segment, (_s, _d, y, x, _c), _shape = page.decode(*item, **decodeargs)
+        if segment is not None:
+            block = segment[0, :rows - y, :cols - x, sample]
+            out[y:y + block.shape[0], x:x + block.shape[1]] = block
+
+    fh = page.parent.filehandle
+    workers = min(page.maxworkers, len(wanted))
+    if workers < 2:
+        for item in fh.read_segments(offsets, counts, indices=wanted, sort=True):
+            decode(item)
+        return out
+    with ThreadPoolExecutor(workers) as pool:  # the codecs release the GIL; segments never overlap in ``out``
+        for chunk in fh.read_segments(offsets, counts, indices=wanted, sort=True, flat=False):
+            for _ in pool.map(decode, chunk):
+                pass
     return out
+
+
+def _mask(path: str, page: tifffile.TiffPage | None, shape: tuple[int, int], notes: list[str]) -> np.ndarray | None:
+    """Cells a GDAL internal mask marks invalid (True), or None without a mask of the image's size."""
+    if page is None or tuple(page.shaped[2:4]) != shape or page.shaped[0] * page.shaped[4] != 1:
+        return None
+    _check_codec(path, page)
+    invalid = _segments(page, 1, np.ones(shape, dtype=page.dtype)) == 0
+    if invalid.any():
+        notes.append(f"internal mask: {int(invalid.sum())} cells masked as no data")
+    return invalid
+
+
+def _crs(keys: dict[int, int], notes: list[str]) -> str | None:
+    projected, geographic = keys.get(_KEY_PROJECTED), keys.get(_KEY_GEOGRAPHIC)
+    code = projected if projected is not None or keys.get(_KEY_MODEL) == 1 else geographic
+    if code == _USER_DEFINED:
+        notes.append("the CRS is user-defined (GeoKeys without an EPSG code): read without a CRS")
+        return None
+    return f"EPSG:{code}" if code else None
 
 
 def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "float32",

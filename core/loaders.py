@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 
 from .block import Block
-from .errors import InputError
+from .errors import InputError, SettingsError
 from .io_asciigrid import read_ascii_grid
 from .io_colmap import is_colmap_model, read_colmap
 from .io_geotiff import read_geotiff
@@ -43,19 +43,22 @@ def load_cameras(path: str | os.PathLike[str], photos: str | os.PathLike[str] | 
 
 
 def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np.ndarray | None = None,
-             max_cells: int = DEFAULT_MAX_CELLS) -> Raster:
+             max_cells: int = DEFAULT_MAX_CELLS, band: int | None = None) -> Raster:
     """A GeoTIFF, ESRI ASCII grid, or point cloud (PLY / XYZ) rasterised by per-cell median.
 
     ``cell`` is the cell size for point clouds (default: from the point density, see
     :func:`~bathywarp.core.io_pointcloud.auto_cell`). A raster or grid of more than
     ``max_cells`` cells is refused before it is allocated.
     ``origin`` (x0, y0, z0), when given, is subtracted: the raster comes back in the
-    block's local frame.
+    block's local frame. ``band`` (1-based) picks a GeoTIFF band (default 1; the other
+    formats have one). What the reader noticed is in the raster's ``notes``.
     """
     path = os.fspath(path)
     low = path.lower()
+    if band not in (None, 1) and not low.endswith((".tif", ".tiff")):
+        raise SettingsError(f"band {band!r} is for a GeoTIFF DSM; {os.path.basename(path)} has one band")
     if low.endswith((".tif", ".tiff")):
-        raster = read_geotiff(path, max_cells)
+        raster = read_geotiff(path, max_cells, band=band)
     elif low.endswith(".asc"):
         raster = read_ascii_grid(path, max_cells)
     elif low.endswith((".ply", ".xyz", ".txt", ".csv")):

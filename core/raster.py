@@ -29,6 +29,7 @@ class Raster:
     crs: str | None = None
     nodata: float | None = None  # the value used for NaN cells when written to a file
     source: str | None = field(default=None, compare=False, repr=False)   # the file it was read from
+    notes: tuple[str, ...] = field(default=(), compare=False, repr=False)  # what its reader noticed in the file
 
     def __post_init__(self) -> None:
         data = np.asarray(self.data, dtype=np.float64)
@@ -43,6 +44,7 @@ class Raster:
         if self.nodata is not None:
             data[data == self.nodata] = np.nan
         object.__setattr__(self, "data", data)
+        object.__setattr__(self, "notes", tuple(self.notes))
         for name in ("x0", "y0", "dx", "dy"):
             object.__setattr__(self, name, float(getattr(self, name)))
 
@@ -120,11 +122,11 @@ class Raster:
         return replace(self, data=self.data + dz, x0=self.x0 + dx, y0=self.y0 + dy)
 
     def with_data(self, data: ArrayLike) -> "Raster":
-        """Other values on the same grid (a derived raster: it no longer comes from the file)."""
+        """Other values on the same grid (a derived raster: it no longer comes from the file, nor its notes)."""
         data = np.asarray(data, dtype=np.float64)
         if data.shape != self.shape:
             raise SettingsError(f"new raster data has shape {data.shape}, expected {self.shape}")
-        return replace(self, data=data, source=None)
+        return replace(self, data=data, source=None, notes=())
 
     @classmethod
     def empty(cls, xmin: float, ymax: float, cols: int, rows: int, cell: float, crs: str | None = None) -> "Raster":
