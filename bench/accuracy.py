@@ -192,7 +192,7 @@ def bench_poses(block_dir: str, iterations: int) -> dict:
                 "--mode", "snell", "--iterations", str(iterations), "--tolerance", "0", "--keep-going",
                 "--reorient", how, "--reference", truth, "--out", out, "--json"]
         if how != "none":
-            argv[-2:-2] = ["--positions", os.path.join(block_dir, "positions.csv")]
+            argv += ["--positions", os.path.join(block_dir, "positions.csv")]
         if cli(argv) != 0:
             raise SystemExit(f"correct {label} failed")
         res["seconds"][label] = round(time.perf_counter() - t, 1)
