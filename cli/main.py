@@ -13,7 +13,7 @@ import sys
 from typing import Callable
 
 from ..core.errors import describe, fault_line, is_user_fault
-from . import accuracy, correct, orient, plan, simulate
+from . import accuracy, correct, orient, plan, simulate, water
 from .flags import Formatter
 
 PROG = "bathywarp"
@@ -48,14 +48,16 @@ examples:
   bathywarp theory --focal-mm 4.3 --pixel-um 1.55 --format 4000x3000 \\
       --height 100 --overlap 80 --apparent-depth 15 --ior 1.34 --png map.png
   bathywarp index --salinity 35 --temperature 20 --wavelength 550
+  bathywarp water-level --shoreline shore.csv --dsm dsm.tif --model tilted
   bathywarp simulate block --also-dry
   bathywarp correct --images block/photos --cameras block/colmap --water-level 0 \\
       --ior 1.34 --reference block/truth_dsm.tif --out run
   bathywarp evaluate --run run --checkpoints block/checkpoints.csv --water-level 0 \\
       --report report.html
 
-A typical survey: correct (or warp + your own MVS + correct --resume-with), then
-calibrate-cf and evaluate against check points; compare puts every method in one table.
+A typical survey: water-level (from shoreline points) for --water-level, correct (or
+warp + your own MVS + correct --resume-with), then calibrate-cf and evaluate against
+check points; compare puts every method in one table.
 
 Run 'bathywarp VERB --help' for the manual of a verb.
 """
@@ -64,7 +66,7 @@ Run 'bathywarp VERB --help' for the manual of a verb.
 VERBS: list[Callable[[argparse._SubParsersAction], None]] = [
     plan.add_theory, plan.add_index, simulate.add_simulate, correct.add_warp, correct.add_dsm, correct.add_correct,
     accuracy.add_calibrate, accuracy.add_evaluate, accuracy.add_compare,
-    orient.add_sfm, orient.add_reorient]
+    orient.add_sfm, orient.add_reorient, water.add_water_level]
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
