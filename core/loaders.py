@@ -19,10 +19,15 @@ from .raster import Raster
 DSM_SUFFIXES = (".tif", ".tiff", ".asc", ".ply", ".xyz", ".txt", ".csv")
 
 
-def load_cameras(path: str | os.PathLike[str], photos: str | os.PathLike[str] | None = None) -> Block:
+def load_cameras(path: str | os.PathLike[str], photos: str | os.PathLike[str] | None = None,
+                 crs: object = None, dsm_crs: object = None) -> Block:
     """A COLMAP model folder (binary or text, or a folder holding ``sparse/0``) or a Metashape XML.
 
     With ``photos``, every image must exist in that folder (the error lists the missing ones).
+    A georeferenced Metashape XML (geocentric cameras) is taken into a projected working CRS:
+    ``crs`` (EPSG code, WKT or PROJ string) when given, else ``dsm_crs`` when projected, else
+    the chunk's own when projected, else the UTM zone of the block's centre
+    (:func:`~bathywarp.core.io_metashape.read_metashape_xml`). COLMAP models keep their CRS.
     """
     path = os.fspath(path)
     if os.path.isdir(path):
@@ -34,7 +39,7 @@ def load_cameras(path: str | os.PathLike[str], photos: str | os.PathLike[str] | 
     elif os.path.isfile(path) and path.lower().endswith(".xml"):
         if not is_metashape_xml(path):
             raise InputError(path, "XML is not a Metashape camera export (<document><chunk>...)")
-        block = read_metashape_xml(path)
+        block = read_metashape_xml(path, crs=crs, dsm_crs=dsm_crs)
     elif not os.path.exists(path):
         raise InputError(path, "cameras file or folder does not exist")
     else:
