@@ -10,7 +10,7 @@ from ..core.errors import BathywarpError
 from ..core.settings import DEFAULTS as D
 from ..core.settings import MODES, REORIENT_MODES
 from .flags import (Formatter, add_block_flags, add_limits, add_matching, add_water, block_from, check_out, ior_from,
-                    load_dsm_for, wrap)
+                    load_dsm_for, check_water_flags, water_from, wrap)
 
 PROG = "bathywarp"
 
@@ -37,9 +37,13 @@ def add_warp(sub: argparse._SubParsersAction) -> None:
         epilog=wrap("""
             example:
               bathywarp warp --images photos --cameras sparse/0 --dsm dsm.tif \\
-                  --water-level 0 --ior 1.34 --mode snell --out warped"""))
+                  --water-level 0 --ior 1.34 --mode snell --out warped
+              bathywarp warp --images photos --cameras sparse/0 --dsm dsm.tif \\
+                  --water-surface river.json --ior 1.333 --out warped
+            --water-surface takes a tilted plane or a raster of water heights (a river):
+            the rays are refracted about the surface's local normal."""))
     add_block_flags(p)
-    add_water(p)
+    add_water(p, surface=True)
     p.add_argument("--mode", choices=("paper", "snell"), default=D["mode"], help=f"warp model (default {D['mode']})")
     p.add_argument("--step", type=int, default=D["step"], metavar="PX",
                    help=f"grid step in whole pixels (default {D['step']})")
@@ -65,10 +69,14 @@ def _run_warp(args: argparse.Namespace) -> dict:
     settings.check()                              # before the cameras are read
     check_threads(args.threads)
     n = ior_from(args)
-    surface = WaterSurface.horizontal(args.water_level)
+    if args.water_level is not None:
+        WaterSurface.horizontal(args.water_level)   # a bad level refused before the cameras are read
+    check_water_flags(args)
     block = block_from(args)
+    surface = water_from(args, block)
     settings.check(block)
     check_block(block, args.water_level, args.max_pixels)
+    surface.check_cameras_above(block.centres, block.names)
     check_out(args, block, args.out)
     dsm = load_dsm_for(args.dsm, args, block.origin)
     check_overlap(dsm, block, args.dsm)
@@ -106,8 +114,9 @@ def add_dsm(sub: argparse._SubParsersAction) -> None:
     add_block_flags(p, dsm=None)
     p.add_argument("--out", required=True, metavar="FILE", help="output GeoTIFF")
     add_matching(p)
-    p.add_argument("--refraction", action="store_true", help="triangulate with refracted rays (needs water level, n)")
-    add_water(p, required=False)
+    p.add_argument("--refraction", action="store_true",
+                   help="triangulate with refracted rays (needs --water-level or --water-surface, and n)")
+    add_water(p, required=False, surface=True)
     p.add_argument("--json", action="store_true", help="print the statistics as JSON on the last line")
     p.set_defaults(func=_run_dsm)
 
@@ -123,15 +132,15 @@ def _run_dsm(args: argparse.Namespace) -> dict:
     check_threads(args.threads)
     if args.cell is not None and not args.cell > 0:
         raise BathywarpError(f"--cell {args.cell} must be a positive number of metres")
+    if args.refraction and not check_water_flags(args, needed=False):
+        raise BathywarpError("--refraction needs --water-level or --water-surface")
     block = block_from(args)
     check_block(block, args.water_level if args.refraction else None, args.max_pixels)
     check_out(args, block, args.out)
     surface = n = None
     if args.refraction:
-        if args.water_level is None:
-            raise BathywarpError("--refraction needs --water-level")
         n = ior_from(args)
-        surface = WaterSurface.horizontal(args.water_level)
+        surface = water_from(args, block)
         surface.check_cameras_above(block.centres, block.names)
     res = build_dsm(block, cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None, surface=surface,
                     ior=n, threads=args.threads, progress=None if args.json else ProgressBar("match"))
@@ -173,9 +182,11 @@ def add_correct(sub: argparse._SubParsersAction) -> None:
               bathywarp correct --images photos --cameras cameras.xml --dsm dsm.tif \\
                   --water-level 0 --ior 1.34 --mode paper --iterations 3 --out run
               bathywarp correct ... --dsm-source external --out run     (then)
-              bathywarp correct ... --dsm-source external --out run --resume-with dem1.tif"""))
+              bathywarp correct ... --dsm-source external --out run --resume-with dem1.tif
+              bathywarp correct --images photos --cameras cameras.xml --water-surface river.json \\
+                  --ior 1.333 --out run      (a tilted or raster water surface; --reorient none)"""))
     add_block_flags(p, dsm="optional")
-    add_water(p)
+    add_water(p, surface=True)
     p.add_argument("--mode", choices=MODES, default=D["mode"], help=f"correction (default {D['mode']})")
     p.add_argument("--iterations", type=int, default=D["iterations"], metavar="K",
                    help=f"most iterations (default {D['iterations']})")
@@ -218,12 +229,15 @@ def _run_correct(args: argparse.Namespace) -> dict:
     from ..core.adjust import read_positions
     from ..core.reorient import default_reorient
 
+    check_water_flags(args)
     block = block_from(args)
+    surface = water_from(args, block)
+    level, other = _level_of(surface, block)
     reorient = default_reorient(block) if args.reorient == "auto" else args.reorient
     if args.positions and reorient == "none":
         raise BathywarpError("--positions is the datum of a re-orientation: it needs --reorient ba or retriangulate"
                              + (" (auto chose none for these poses)" if args.reorient == "auto" else ""))
-    settings = CorrectionSettings(water_level=args.water_level, ior=ior_from(args), mode=args.mode,
+    settings = CorrectionSettings(water_level=level, water_surface=other, ior=ior_from(args), mode=args.mode,
                                   iterations=args.iterations, tolerance=args.tolerance, step=args.step,
                                   cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None,
                                   dsm_source=args.dsm_source, threads=args.threads, relaxation=args.relaxation,
@@ -248,6 +262,16 @@ def _run_correct(args: argparse.Namespace) -> dict:
     for note in rep.get("notes", []):
         print(f"{PROG} correct: note: {note}", file=sys.stderr)
     return rep
+
+
+def _level_of(surface, block) -> tuple[float, object]:
+    """(water_level, water_surface) of the settings: a horizontal plane is its level alone; any other
+    surface is kept, with its mean height under the cameras as the representative level."""
+    from ..core.surface import WaterSurface
+
+    if isinstance(surface, WaterSurface) and surface.is_horizontal:
+        return float(surface.offset), None
+    return surface.level_near(block.centres[:, :2]), surface
 
 
 def _reoriented_line(summary: dict) -> str:

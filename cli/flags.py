@@ -74,10 +74,44 @@ def say_notes(args: argparse.Namespace, notes: list[str]) -> None:
             print(f"bathywarp {args.verb}: note: {note}", file=sys.stderr)
 
 
-def add_water(p: argparse.ArgumentParser, required: bool = True) -> None:
-    p.add_argument("--water-level", type=float, required=required, metavar="Z",
-                   help="height of the water surface, in the block's coordinates")
+def add_water(p: argparse.ArgumentParser, required: bool = True, surface: bool = False) -> None:
+    """--water-level Z (and, with ``surface``, --water-surface FILE instead: exactly one, see :func:`water_from`)."""
+    if not surface:
+        p.add_argument("--water-level", type=float, required=required, metavar="Z",
+                       help="height of the water surface, in the block's coordinates")
+    else:
+        p.add_argument("--water-level", type=float, metavar="Z",
+                       help="height of the (horizontal) water surface, in the block's coordinates"
+                       + ("; or --water-surface" if required else ""))
+        p.add_argument("--water-surface", metavar="FILE",
+                       help="the water surface instead of a level: the JSON of 'bathywarp water-level --out' "
+                            "(horizontal, tilted plane, or tin with its GeoTIFF beside it) or a GeoTIFF of water "
+                            "heights, in the block's coordinates (the block's origin is subtracted)")
     add_ior(p)
+
+
+def check_water_flags(args: argparse.Namespace, needed: bool = True) -> bool:
+    """Exactly one of --water-level and --water-surface (before anything is read); False: neither, not needed."""
+    level, path = args.water_level, getattr(args, "water_surface", None)
+    if level is not None and path is not None:
+        raise BathywarpError("give either --water-level or --water-surface, not both")
+    if level is None and path is None:
+        if not needed:
+            return False
+        raise BathywarpError("the water is needed: --water-level Z (a horizontal surface) or --water-surface FILE")
+    return True
+
+
+def water_from(args: argparse.Namespace, block=None, needed: bool = True):
+    """The water surface of --water-level or --water-surface (exactly one), in the block's local frame;
+    None when neither is given and ``needed`` is false."""
+    from ..core.surface import water_surface_from
+
+    if not check_water_flags(args, needed):
+        return None
+    level, path = args.water_level, getattr(args, "water_surface", None)
+    return water_surface_from(level, path, None if block is None else block.origin,
+                              getattr(args, "max_cells", DEFAULT_MAX_CELLS))
 
 
 def add_matching(p: argparse.ArgumentParser) -> None:

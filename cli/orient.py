@@ -92,7 +92,7 @@ def add_sfm(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--images", required=True, metavar="DIR", help="folder of the photos (sub-folders too)")
     p.add_argument("--positions", required=True, metavar="CSV", help="camera positions: name,x,y,z[,sigma]")
     p.add_argument("--calibration", metavar="PATH", help="camera calibration held fixed (default: self-calibrate)")
-    add_water(p, required=False)
+    add_water(p, required=False, surface=True)
     _add_adjust_flags(p)
     _add_feature_flags(p)
     p.add_argument("--out", required=True, metavar="MODEL", help="output COLMAP model folder (replaced)")
@@ -128,7 +128,7 @@ def add_reorient(sub: argparse._SubParsersAction) -> None:
     add_block_flags(p, dsm=None)
     p.add_argument("--positions", metavar="CSV", help="camera positions: name,x,y,z[,sigma] (default: the given "
                    "camera centres)")
-    add_water(p)
+    add_water(p, surface=True)
     _add_adjust_flags(p)
     _add_feature_flags(p)
     p.add_argument("--out", required=True, metavar="MODEL", help="output COLMAP model folder (replaced)")
@@ -176,6 +176,17 @@ class _Work:
         shutil.rmtree(self.path, ignore_errors=True)
 
 
+def _horizontal_only(args: argparse.Namespace, block, needed: bool = True) -> None:
+    """--water-surface: the refraction-aware adjustment takes a horizontal plane only (its level
+    becomes --water-level); a tilted plane or a raster surface is refused."""
+    from ..core.surface import horizontal_level
+    from .flags import check_water_flags, water_from
+
+    if check_water_flags(args, needed) and args.water_surface is not None:
+        args.water_level = horizontal_level(water_from(args, block))
+        args.water_surface = None
+
+
 def _run_sfm(args: argparse.Namespace) -> dict:
     from ..core.adjust import position_priors, read_positions
     from ..core.progress import ProgressBar
@@ -183,6 +194,7 @@ def _run_sfm(args: argparse.Namespace) -> dict:
     from ..core.sfm import SfmSettings, load_calibration, run_sfm
     from ..core.tracks import tracks_from_reconstruction
 
+    _horizontal_only(args, None, needed=False)
     water = args.water_level is not None
     if not water and (args.ior is not None or args.salinity is not None or args.temperature is not None):
         raise BathywarpError("the refractive index needs --water-level too")
@@ -223,6 +235,7 @@ def _run_reorient(args: argparse.Namespace) -> dict:
 
     n = ior_from(args)
     block = block_from(args)
+    _horizontal_only(args, block)
     check_out(args, block, args.out, **{"--positions": args.positions})
     table = read_positions(args.positions) if args.positions else None
     settings = _adjust_settings(args, False)

@@ -7,12 +7,13 @@ from .evaluate import error_stats
 from .raster import Raster
 
 
-def compare_surfaces(dsm: Raster, reference: Raster, water_level: float, min_depth: float = 0.5,
+def compare_surfaces(dsm: Raster, reference: Raster, water_level, min_depth: float = 0.5,
                      gsd: float | None = None) -> dict:
     """Errors of ``dsm`` (at its cell centres) against ``reference`` (bilinear), split into seabed and land.
 
     Seabed: reference deeper than ``min_depth`` below ``water_level``; land: reference above the water.
-    Error = DSM − reference (negative: the DSM is too deep).
+    Error = DSM − reference (negative: the DSM is too deep). ``water_level`` is a number, or
+    the water's height per cell of ``dsm`` (an array of its shape: a tilted or raster surface).
     """
     ref = reference.sample_at(dsm)
     err = dsm.data - ref
@@ -27,8 +28,10 @@ def compare_surfaces(dsm: Raster, reference: Raster, water_level: float, min_dep
             if gsd:
                 row.update(rmse_gsd=row["rmse"] / gsd, me_gsd=row["me"] / gsd)
             if name == "seabed":
-                depth_true = water_level - ref[known & np.isfinite(err)]
-                depth_dsm = water_level - dsm.data[known & np.isfinite(err)]
+                use = known & np.isfinite(err)
+                zw = water_level[use] if np.ndim(water_level) else water_level
+                depth_true = zw - ref[use]
+                depth_dsm = zw - dsm.data[use]
                 row["depth_ratio"] = float(np.median(depth_dsm / depth_true))
         out[name] = row
     return out

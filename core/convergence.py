@@ -36,8 +36,11 @@ def best_iteration(iterations: list[dict]) -> int:
     return min(ch)[1] if ch else iterations[-1]["iteration"]
 
 
-def surface_change(new: Raster, old: Raster, water_level: float) -> SurfaceChange:
-    """Change of the submerged DSM between two iterations (new − old, at ``new``'s cells)."""
+def surface_change(new: Raster, old: Raster, water_level) -> SurfaceChange:
+    """Change of the submerged DSM between two iterations (new − old, at ``new``'s cells).
+
+    ``water_level``: a number, or the water's height per cell of ``new`` (an array of its shape).
+    """
     prev = old.sample_at(new)
     both = np.isfinite(prev) & np.isfinite(new.data)
     sub = both & ((new.data < water_level) | (prev < water_level))

@@ -28,7 +28,7 @@ from .photos import check_photo_size, read_gray
 from .progress import CancelCheck, Progress, check_cancel
 from .raster import Raster, group_median, grow_into
 from .stats import DsmStats
-from .surface import WaterSurface
+from .surface import Surface, WaterSurface
 
 
 @dataclass
@@ -171,7 +171,7 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
 
 
 def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = None,
-              z_range: tuple[float, float] | None = None, surface: WaterSurface | None = None,
+              z_range: tuple[float, float] | None = None, surface: Surface | None = None,
               ior: float | None = None, settings: MatchSettings = MatchSettings(), threads: int | None = None,
               progress: Progress | None = None, cancelled: CancelCheck | None = None) -> DsmResult:
     """Dense DSM of the block's photos (``block`` must have photo paths). See the module docstring."""
@@ -215,7 +215,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
                      notes)
 
 
-def _search_heights(block: Block, z_range: tuple[float, float] | None, surface: WaterSurface | None,
+def _search_heights(block: Block, z_range: tuple[float, float] | None, surface: Surface | None,
                     ior: float | None) -> tuple[tuple[float, float], tuple[float, float]]:
     """The ground's height range, and the matcher's search range around it."""
     if z_range is None:
@@ -224,7 +224,8 @@ def _search_heights(block: Block, z_range: tuple[float, float] | None, surface: 
     pad = 0.25 * (z_hi - z_lo) + 0.5
     if surface is not None and ior is not None:
         # Refracted matches lie deeper than straight ones: widen the search downwards.
-        z_w = float(surface.height_at(0.0, 0.0))
+        z_w = float(surface.height_at(0.0, 0.0)) if isinstance(surface, WaterSurface) and surface.is_horizontal \
+            else surface.level_near(block.centres[:, :2])
         z_lo = min(z_lo, z_w - (ior + 0.2) * max(0.0, z_w - z_lo))
     return (z_lo, z_hi), (z_lo - pad, z_hi + pad)
 

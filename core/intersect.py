@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .surface import WaterSurface
+from .surface import Surface
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,7 @@ def intersect_lines(origins: ArrayLike, directions: ArrayLike,
     return pts, t, res
 
 
-def triangulate(centres: ArrayLike, directions: ArrayLike, surface: WaterSurface | None = None,
+def triangulate(centres: ArrayLike, directions: ArrayLike, surface: Surface | None = None,
                 n_water: float | None = None, valid: ArrayLike | None = None) -> Intersection:
     """Triangulate M points from N rays each, refracting at the water where it matters.
 
@@ -100,7 +100,7 @@ def triangulate(centres: ArrayLike, directions: ArrayLike, surface: WaterSurface
             cb, vb = c[idx], v[idx]
             vb = vb / np.linalg.norm(vb, axis=-1, keepdims=True)
             _, hits = surface.intersect(cb, vb)
-            v2 = surface.refract(vb.reshape(-1, 3), n_water).reshape(vb.shape)
+            v2 = surface.refract(vb.reshape(-1, 3), n_water, at=hits.reshape(-1, 3)).reshape(vb.shape)
             ok_b = None if valid is None else np.asarray(valid, dtype=bool)[idx]
             p2, t2, r2 = intersect_lines(hits, v2, ok_b)
             use = np.isfinite(p2[:, 0]) & (surface.signed_height(p2) <= 0.0)

@@ -129,7 +129,7 @@ def warp_key(block: Block, image: BlockImage, dsm: RaycastGrid, surface: WaterSu
     """A digest of everything one warped photo depends on: a resumed photo must match it."""
     cam = block.camera_of(image)
     parts = {"settings": [settings.mode, int(settings.step), int(settings.jpeg_quality)], "ior": float(ior),
-             "surface": [*map(float, surface.normal), float(surface.offset)], "dsm": dsm_digest,
+             "surface": surface.key(), "dsm": dsm_digest,
              "camera": [cam.model, cam.width, cam.height, *map(float, cam.params)],
              "pose": [float(v) for v in (*image.pose.rotation.ravel(), *image.pose.centre)],
              "photo": photo_signature(image.path) if image.path else None}

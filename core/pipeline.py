@@ -44,7 +44,7 @@ from .resume import check_or_record, fingerprint
 from .runfolder import RunFolder
 from .settings import MODES, CorrectionSettings, check_threads
 from .stats import IterationStats, WarpSummary
-from .surface import WaterSurface
+from .surface import Surface, WaterSurface, horizontal_level
 
 # The loop's settings and checks, importable from here as before.
 __all__ = ["MODES", "CorrectionSettings", "check_block", "check_overlap", "check_threads", "read_report",
@@ -81,7 +81,7 @@ class _Run:
     block: Block
     folder: RunFolder
     settings: CorrectionSettings
-    surface: WaterSurface
+    surface: Surface
     report: dict
     progress: Progress | None
     cancelled: CancelCheck | None
@@ -105,7 +105,7 @@ class _Run:
         the iteration's statistics (a dict, with the accuracy when there is a reference) join the report."""
         dsm = _load_local(self.folder.dsm(k), self.block)
         if self.reference is not None:
-            st["accuracy"] = compare_surfaces(dsm, self.reference, self.settings.water_level, gsd=self.report["gsd"])
+            st["accuracy"] = compare_surfaces(dsm, self.reference, _level(self, dsm), gsd=self.report["gsd"])
         self.report["iterations"].append(st)
         return dsm
 
@@ -139,7 +139,7 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
         gsd = block.mean_gsd(settings.water_level)
         report: dict = {"settings": {**fp, "iterations": settings.iterations, "tolerance": _tolerance(settings, gsd)},
                         "gsd": gsd, "iterations": [], "status": "running", "notes": []}
-        run = _Run(block, folder, settings, WaterSurface.horizontal(settings.water_level), report, progress,
+        run = _Run(block, folder, settings, settings.surface, report, progress,
                    cancelled, reference, positions=positions)
         _reorient_first(run)
         t_run = time.perf_counter()
@@ -166,7 +166,8 @@ def _reorient_first(run: _Run) -> None:
         photos = _photos_root(run.block)
         if photos is None:
             raise InputError(run.block.source, "--reorient needs the photos: load the block with its photos folder")
-        block, summary = reoriented_block(run.block, photos, run.folder.reoriented, s.water_level, s.ior,
+        level = horizontal_level(s.water_surface, s.water_level)      # a tilted or raster surface is refused
+        block, summary = reoriented_block(run.block, photos, run.folder.reoriented, level, s.ior,
                                           run.positions, progress=run.stage(0, "re-orientation"),
                                           cancelled=run.cancelled)
         run.block = _same_photos(block, run.block, by_path=True)
@@ -210,7 +211,8 @@ def _retriangulated(run: _Run, k: int, warped: Block, st: IterationStats) -> Blo
         check_cancel(run.cancelled, f"iteration {k}'s re-triangulation")
         work = tempfile.mkdtemp(prefix=".tmp-retri-", dir=f.iteration(k))
         try:
-            block, summary = retriangulate(warped, f.images(k), work, run.settings.water_level, *run.prior,
+            level = horizontal_level(run.settings.water_surface, run.settings.water_level)
+            block, summary = retriangulate(warped, f.images(k), work, level, *run.prior,
                                            progress=run.stage(k, "re-triangulation"), cancelled=run.cancelled)
         finally:
             shutil.rmtree(work, ignore_errors=True)
@@ -331,7 +333,7 @@ def _iteration(run: _Run, k: int, prev: Raster, resume_with: Raster | None) -> I
     if not new.valid.any():
         return f"iteration {k}'s DSM came out empty (no cell matched); nothing of it was kept"
     _save_dsm(new, run.block, f.dsm(k))
-    st.change = surface_change(new, prev, s.water_level)
+    st.change = surface_change(new, prev, _level(run, new))
     st.valid_share = float(new.valid.mean())
     st.seconds = round(time.perf_counter() - t0, 2)
     write_json(f.stats(k), st.to_dict())
@@ -349,7 +351,7 @@ def _matched(run: _Run, k: int, warped: Block, prev: Raster, st: IterationStats)
     st.dsm_seconds = round(time.perf_counter() - t1, 2)
     if new.valid.any() and s.relaxation != 1.0:
         _save_dsm(res.raster, run.block, run.folder.matched_dsm(k))
-        new = _relaxed(new, prev, s.water_level, s.relaxation)
+        new = _relaxed(new, prev, _level(run, new), s.relaxation)
     return new
 
 
@@ -370,7 +372,17 @@ def _external_dsm(run: _Run, k: int, warped: Block, st: IterationStats, resume_w
     return resume_with
 
 
-def _relaxed(new: Raster, prev: Raster, water_level: float, omega: float) -> Raster:
+def _level(run: _Run, raster: Raster) -> float | np.ndarray:
+    """The water's height at ``raster``'s cells: the level of a horizontal plane (a number), else
+    the surface's height per cell (an array of the raster's shape; NaN off a raster surface)."""
+    s = run.surface
+    if isinstance(s, WaterSurface) and s.is_horizontal:
+        return run.settings.water_level if run.settings.water_surface is None else float(s.offset)
+    gx, gy = np.meshgrid(raster.x_centres(), raster.y_centres())
+    return s.height_at(gx, gy)
+
+
+def _relaxed(new: Raster, prev: Raster, water_level: float | np.ndarray, omega: float) -> Raster:
     """Over-relaxed update of the submerged cells: prev + ω·(new − prev), land left as matched.
 
     The loop's error shrinks by a roughly constant factor per iteration, so ω > 1 reaches

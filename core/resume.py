@@ -22,6 +22,8 @@ def fingerprint(block: Block, settings: CorrectionSettings, provisional: Raster 
     """What a resumed run must share with the run in the folder: content and real paths, not spellings
     (and the camera positions a re-orientation holds to, by content)."""
     keep = asdict(settings)
+    # The surface by its content (older runs recorded none: the plane z = water_level, the default None).
+    keep["water_surface"] = None if settings.water_surface is None else settings.water_surface.digest()
     for k in ("iterations", "tolerance", "threads", "stop_on_divergence"):
         keep.pop(k)
     keep["z_range"] = list(keep["z_range"]) if keep["z_range"] else None

@@ -13,7 +13,7 @@ from .errors import SettingsError
 from .matcher import MatchSettings
 from .photowarp import WarpSettings
 from .refraction import check_ior
-from .surface import WaterSurface
+from .surface import Surface, WaterSurface, horizontal_level
 
 MODES = ("paper", "snell", "direct")
 #: How the loop treats the poses: as given; re-oriented through the water once (the refraction-aware
@@ -42,6 +42,10 @@ class CorrectionSettings:
     stop_on_divergence: bool = DEFAULTS["stop_on_divergence"]   # stop when the loop runs away (convergence.py)
     match: MatchSettings = field(default_factory=MatchSettings)  # the dense matcher's settings, recorded too
     reorient: str = DEFAULTS["reorient"]                    # REORIENT_MODES: what the loop does with the poses
+    #: A water surface other than the horizontal plane z = water_level (a tilted plane or a raster of
+    #: heights, :func:`~.surface.water_surface_from`); ``water_level`` is then its representative level
+    #: (the GSD, the footprints and the cameras' first check), the surface itself does the refraction.
+    water_surface: Surface | None = None
 
     def check(self) -> None:
         """Every setting on its own, before any work (the block-dependent checks: :func:`validate`)."""
@@ -49,6 +53,12 @@ class CorrectionSettings:
             raise SettingsError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         check_ior(self.ior)
         WaterSurface.horizontal(self.water_level)
+        if self.water_surface is not None:
+            if not isinstance(self.water_surface, Surface):
+                raise SettingsError(f"water surface {self.water_surface!r} is not a water surface "
+                                    "(WaterSurface, RasterWaterSurface)")
+            if self.reorient in ("ba", "retriangulate"):
+                horizontal_level(self.water_surface, self.water_level)   # refused unless a horizontal plane
         if self.iterations < 1:
             raise SettingsError(f"iterations must be at least 1, got {self.iterations}")
         if self.tolerance is not None and not (np.isfinite(self.tolerance) and self.tolerance >= 0):
@@ -71,6 +81,11 @@ class CorrectionSettings:
                                 "the lower first")
         check_threads(self.threads)
         self.warp.check()
+
+    @property
+    def surface(self) -> Surface:
+        """The water surface the correction refracts at."""
+        return self.water_surface if self.water_surface is not None else WaterSurface.horizontal(self.water_level)
 
     @property
     def warp(self) -> WarpSettings:

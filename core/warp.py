@@ -8,8 +8,9 @@ For one photo, on a grid every ``step`` pixels:
    - ``paper`` (Eq. 12): the point moves radially from the principal point (in
      undistorted image coordinates) by c_air / c_mixed, c_mixed = (P_air + n·P_water)·c_air,
      with P_water the share of the camera-to-point height below the water (Fig. 7);
-   - ``snell``: the ray is refracted at the surface and intersected with the DSM again;
-     a' is the straight projection of that seabed point into the same camera.
+   - ``snell``: the ray is refracted at the surface (about its local normal: a horizontal
+     or tilted plane, or a raster of water heights, :mod:`.surface`) and intersected with
+     the DSM again; a' is the straight projection of that seabed point into the same camera.
 
 The grid of a → a' is a forward map; :func:`invert_map` turns it into the
 backward map cv2.remap needs (for every output pixel, its source), by fixed-point
@@ -28,7 +29,7 @@ from .camera import Camera, Pose, backproject, project, to_opencv_pixels
 from .errors import SettingsError
 from .raycast import RaycastGrid
 from .refraction import check_ior
-from .surface import WaterSurface
+from .surface import Surface, WaterSurface
 
 MODES = ("paper", "snell")
 
@@ -67,7 +68,7 @@ def grid_axes(width: int, height: int, step: int) -> tuple[NDArray[np.float64], 
     return (np.arange(nx) - 0.5) * step, (np.arange(ny) - 0.5) * step
 
 
-def forward_map(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: WaterSurface, ior: float,
+def forward_map(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: Surface, ior: float,
                 mode: str = "snell", step: int = 16) -> WarpGrid:
     """Where every grid pixel of this photo moves (see the module docstring)."""
     if mode not in MODES:
@@ -80,7 +81,8 @@ def forward_map(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: WaterSurf
     rays = backproject(camera, pose, pix)
     hits = dsm.intersect(pose.centre[None], rays)
     target = pix.copy()
-    dry = hits.hit & (surface.signed_height(np.nan_to_num(hits.points)) >= 0.0)
+    # A point above the water, or where the surface is unknown (off a raster surface), is dry.
+    dry = hits.hit & ~(surface.signed_height(np.nan_to_num(hits.points)) < 0.0)
     if mode == "paper":
         # Eq. 12 needs the point's depth: only rays that reach the DSM under the water move.
         under = hits.hit & ~dry
@@ -93,7 +95,10 @@ def forward_map(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: WaterSurf
     idx = np.flatnonzero(under)
     if idx.size:
         if mode == "paper":
-            target[idx] = _paper_targets(camera, pose, surface, n, pix[idx], hits.points[idx])
+            new = _paper_targets(camera, pose, surface, n, pix[idx], hits.points[idx])
+            ok = np.all(np.isfinite(new), axis=1)
+            target[idx[ok]] = new[ok]
+            idx = idx[ok]
         else:
             new, ok = _snell_targets(camera, pose, dsm, surface, n, rays[idx])
             target[idx[ok]] = new[ok]
@@ -106,22 +111,35 @@ def forward_map(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: WaterSurf
     return WarpGrid(xs, ys, target.reshape(gy.shape + (2,)), moved.reshape(gy.shape), counts)
 
 
-def _paper_targets(camera: Camera, pose: Pose, surface: WaterSurface, n: float, pix: NDArray,
+def _paper_targets(camera: Camera, pose: Pose, surface: Surface, n: float, pix: NDArray,
                    points: NDArray) -> NDArray:
-    """Eq. 12: radial move by c_air / c_mixed in undistorted coordinates (Fig. 7 proportions)."""
-    depth = surface.depth(points)                                  # below the water, > 0
-    cam_h = float(surface.signed_height(pose.centre[None])[0])     # camera above the water
-    p_water = depth / (cam_h + depth)
+    """Eq. 12: radial move by c_air / c_mixed in undistorted coordinates (Fig. 7 proportions).
+
+    P_water is the share of the camera-to-point height below the water. Under a
+    horizontal plane that is depth / (camera height + depth), as in the paper; under a
+    tilted plane or a raster surface the water's height is taken where the pixel's
+    (straight) ray crosses the surface: P_water = (z_s − z_p) / (z_c − z_p). Rays whose
+    crossing is unknown (off a raster surface) come back NaN and do not move.
+    """
+    if isinstance(surface, WaterSurface) and surface.is_horizontal:
+        depth = surface.depth(points)                                  # below the water, > 0
+        cam_h = float(surface.signed_height(pose.centre[None])[0])     # camera above the water
+        p_water = depth / (cam_h + depth)
+    else:
+        rays = points - pose.centre
+        _, at = surface.intersect(np.broadcast_to(pose.centre, rays.shape), rays)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            p_water = (at[:, 2] - points[:, 2]) / (pose.centre[2] - points[:, 2])
     scale = 1.0 / ((1.0 - p_water) * 1.0 + p_water * n)           # c_air / c_mixed
     xy = camera.cam_from_img(pix) * scale[:, None]
     return camera.img_from_cam(np.column_stack([xy, np.ones(len(xy))]))
 
 
-def _snell_targets(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: WaterSurface, n: float,
+def _snell_targets(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: Surface, n: float,
                    rays: NDArray) -> tuple[NDArray, NDArray]:
     """Refract at the surface, hit the DSM again, project the seabed point straight."""
     _, at_surface = surface.intersect(np.broadcast_to(pose.centre, rays.shape), rays)
-    refracted = surface.refract(rays, n)
+    refracted = surface.refract(rays, n, at=at_surface)     # about the local normal where the ray enters
     second = dsm.intersect(at_surface, refracted)
     ok = second.hit
     out = np.full((rays.shape[0], 2), np.nan)

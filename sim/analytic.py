@@ -1,4 +1,5 @@
-"""Photos of a simulated survey without Blender: per pixel the camera ray, Snell at the plane,
+"""Photos of a simulated survey without Blender: per pixel the camera ray, Snell at the water surface
+(a plane, tilted or not, or a raster of heights: about the local normal where the ray enters),
 the hit on the terrain, a procedural texture at the hit.
 
 For tests that need matchable photos of a known surface without Cycles (the numpy-2
@@ -20,7 +21,7 @@ from ..core.block import Block, BlockImage
 from ..core.camera import Camera, Pose, backproject
 from ..core.raster import Raster
 from ..core.raycast import RaycastGrid
-from ..core.surface import WaterSurface
+from ..core.surface import Surface
 
 
 def texture(x: NDArray[np.float64], y: NDArray[np.float64], gsd: float, seed: int = 0) -> NDArray[np.uint8]:
@@ -41,7 +42,7 @@ def texture(x: NDArray[np.float64], y: NDArray[np.float64], gsd: float, seed: in
     return np.clip(40 + 180 * v, 0, 255).astype(np.uint8)
 
 
-def render_photo(camera: Camera, pose: Pose, terrain: RaycastGrid, surface: WaterSurface | None, ior: float,
+def render_photo(camera: Camera, pose: Pose, terrain: RaycastGrid, surface: Surface | None, ior: float,
                  gsd: float, seed: int = 0, rows_per_chunk: int = 64) -> NDArray[np.uint8]:
     """One grey photo: straight rays to the terrain, refracted at ``surface`` when one is given."""
     out = np.zeros((camera.height, camera.width), np.uint8)
@@ -59,7 +60,7 @@ def render_photo(camera: Camera, pose: Pose, terrain: RaycastGrid, surface: Wate
             wet = ~ok | (surface.signed_height(np.where(ok[:, None], p, 0.0)) < 0.0)
             t, s = surface.intersect(o[wet], d[wet])
             crossed = np.isfinite(t)
-            again = terrain.intersect(s[crossed], surface.refract(d[wet][crossed], ior))
+            again = terrain.intersect(s[crossed], surface.refract(d[wet][crossed], ior, at=s[crossed]))
             idx = np.flatnonzero(wet)[crossed]
             p = p.copy()
             ok = ok & ~wet
@@ -70,7 +71,7 @@ def render_photo(camera: Camera, pose: Pose, terrain: RaycastGrid, surface: Wate
     return out
 
 
-def render_block(block: Block, truth: Raster, folder: str, gsd: float, surface: WaterSurface | None = None,
+def render_block(block: Block, truth: Raster, folder: str, gsd: float, surface: Surface | None = None,
                  ior: float = 1.34, seed: int = 0) -> Block:
     """Write every photo of ``block`` (PNG, named as its images) into ``folder``; returns the block on them."""
     grid = RaycastGrid(truth)
