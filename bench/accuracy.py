@@ -136,6 +136,15 @@ def bench_block(block_dir: str, iterations: int) -> dict:
     return res
 
 
+def _quiet(argv: list[str]) -> int:
+    """The CLI with its --json line kept off the bench's output (the runs keep their JSON files)."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        return cli(argv)
+
+
 def _pose_errors(model: str, truth: str) -> dict:
     from bathywarp.core.adjust import pose_errors
     from bathywarp.core.io_colmap import read_colmap
@@ -176,24 +185,26 @@ def bench_poses(block_dir: str, iterations: int) -> dict:
     for photos, name in (("photos_dry", "sfm_dry"), ("photos", "sfm_wet")):
         out = os.path.join(runs, name)
         t = time.perf_counter()
-        if not os.path.isdir(out) and cli(["sfm", "--images", os.path.join(block_dir, photos), "--out", out,
-                                           *common]) != 0:
+        if not os.path.isdir(out) and _quiet(["sfm", "--images", os.path.join(block_dir, photos), "--out", out,
+                                              *common]) != 0:
             raise SystemExit(f"sfm on {photos} failed")
         res["seconds"][name] = round(time.perf_counter() - t, 1)
         res[name] = _pose_errors(out, truth_model)
     wet = os.path.join(block_dir, "photos")
-    loops = [("true poses", truth_model, "none"), ("plain SfM poses", os.path.join(runs, "sfm_wet"), "none"),
-             ("SfM + adjustment (ba)", os.path.join(runs, "sfm_wet"), "ba"),
-             ("SfM + retriangulate", os.path.join(runs, "sfm_wet"), "retriangulate")]
-    for label, model, how in loops:
-        out = os.path.join(runs, "correct_" + ("true" if model == truth_model else how))
+    sfm = os.path.join(runs, "sfm_wet")
+    loops = [("true poses", truth_model, "none", "true"), ("plain SfM poses", sfm, "none", "none"),
+             ("SfM + adjustment (ba)", sfm, "ba", "ba"), ("SfM + retriangulate", sfm, "retriangulate", "retriangulate"),
+             ("SfM + ba, then retriangulate", os.path.join(runs, "correct_ba", "reorient"), "retriangulate",
+              "ba_retriangulate")]
+    for label, model, how, name in loops:
+        out = os.path.join(runs, "correct_" + name)
         t = time.perf_counter()
         argv = ["correct", "--images", wet, "--cameras", model, "--water-level", str(zw), "--ior", str(n),
                 "--mode", "snell", "--iterations", str(iterations), "--tolerance", "0", "--keep-going",
                 "--reorient", how, "--reference", truth, "--out", out, "--json"]
         if how != "none":
             argv += ["--positions", os.path.join(block_dir, "positions.csv")]
-        if cli(argv) != 0:
+        if _quiet(argv) != 0:
             raise SystemExit(f"correct {label} failed")
         res["seconds"][label] = round(time.perf_counter() - t, 1)
         rep = json.load(open(os.path.join(out, "report.json")))
@@ -201,7 +212,7 @@ def bench_poses(block_dir: str, iterations: int) -> dict:
         poses = {"true poses": None, "plain SfM poses": res["sfm_wet"],
                  "SfM + adjustment (ba)": _pose_errors(os.path.join(out, "reorient"), truth_model) if how == "ba"
                  else None}.get(label)
-        if how == "retriangulate":
+        if how == "retriangulate":  # the poses the last iteration's photos were matched with
             poses = _pose_errors(os.path.join(out, f"iter_{final['iteration']:02d}", "poses"), truth_model)
         r = row(label, final["iteration"], final["accuracy"])
         r["poses"] = poses

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import textwrap
 
 from ..core.errors import BathywarpError
@@ -31,6 +32,12 @@ def add_block_flags(p: argparse.ArgumentParser, dsm: str | None = "required") ->
     g.add_argument("--images", required=True, metavar="DIR", help="folder of the original photos (never modified)")
     g.add_argument("--cameras", required=True, metavar="PATH",
                    help="COLMAP model folder (binary or text) or Metashape camera XML")
+    g.add_argument("--crs", metavar="CRS",
+                   help="working coordinate system for a georeferenced Metashape XML: EPSG code (EPSG:32633), "
+                        "WKT or PROJ string; projected, in metres. Default: the DSM's CRS when projected, else the "
+                        "chunk's when projected, else the UTM zone of the block's centre. A 2D CRS means "
+                        "ellipsoidal heights; a compound one (EPSG:32633+3855) geoid heights, and needs its PROJ "
+                        "grid installed locally (Bathywarp never downloads)")
     if dsm == "required":
         g.add_argument("--dsm", required=True, metavar="FILE", help="DSM: GeoTIFF, ESRI ASCII grid, PLY or XYZ")
     elif dsm == "optional":
@@ -124,9 +131,15 @@ def add_matching(p: argparse.ArgumentParser) -> None:
 
 
 def block_from(args: argparse.Namespace):
+    """The block of --cameras on --images, a georeferenced Metashape XML in the working CRS (--crs, else the
+    --dsm GeoTIFF's, ...)."""
+    from ..core.io_geotiff import geotiff_crs
     from ..core.loaders import load_cameras
 
-    return load_cameras(args.cameras, args.images)
+    dsm = getattr(args, "dsm", None)
+    dsm_crs = geotiff_crs(dsm) if isinstance(dsm, str) and dsm.lower().endswith((".tif", ".tiff")) \
+        and os.path.isfile(dsm) else None
+    return load_cameras(args.cameras, args.images, crs=getattr(args, "crs", None), dsm_crs=dsm_crs)
 
 
 def check_out(args: argparse.Namespace, block, out: str | None, flag: str = "--out", **more: str | None) -> None:

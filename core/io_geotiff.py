@@ -87,6 +87,17 @@ def epsg_of(crs: str | None) -> int | None:
     return int(m.group(1)) if m else None
 
 
+def geotiff_crs(path: str | os.PathLike[str]) -> str | None:
+    """The CRS (``EPSG:n``) a GeoTIFF's GeoKeys name, from its header alone (no pixel decoded); None
+    when it names none or the file is not a readable TIFF (:func:`read_geotiff` says why later)."""
+    try:
+        with tifffile.TiffFile(os.fspath(path)) as tif:
+            page, _ = _full_resolution(os.fspath(path), tif, [])
+            return _crs(_geokeys({t.code: t.value for t in page.tags.values()}), [])
+    except Exception:  # noqa: BLE001 - a damaged file is reported by the reader itself
+        return None
+
+
 def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELLS,
                  band: int | None = None) -> Raster:
     """Read one band (``band``, 1-based; default 1) of a GeoTIFF as a north-up :class:`Raster`.

@@ -383,3 +383,21 @@ def test_transform_points_and_rotations():
         assert _angle(r, want) < 1e-9
     with pytest.raises(SettingsError, match="could not be transformed"):
         crs.transform_points([[15.0, 45.0, 0.0], [15.0, 95.0, 0.0]], "EPSG:4979", "EPSG:32633")
+
+
+def test_cli_block_takes_crs_and_the_dsm_geotiffs(tmp_path, truth):
+    """The verbs' block: --crs, else the --dsm GeoTIFF's CRS read from its header."""
+    import argparse
+
+    from bathywarp.cli.flags import block_from
+    from bathywarp.core.io_geotiff import geotiff_crs, write_geotiff
+    from bathywarp.core.raster import Raster
+
+    path = str(metashape_xml(tmp_path / "cameras.xml", truth, WKT["wgs84"], 2))
+    dsm = str(tmp_path / "dsm.tif")
+    write_geotiff(Raster(np.zeros((4, 4)), 0.0, 4.0, 1.0, 1.0, crs="EPSG:32634"), dsm)
+    assert geotiff_crs(dsm) == "EPSG:32634" and geotiff_crs(str(tmp_path / "cameras.xml")) is None
+    ns = lambda **kw: argparse.Namespace(cameras=path, images=None, **kw)  # noqa: E731
+    assert block_from(ns(crs=None, dsm=dsm)).crs == "EPSG:32634"
+    assert block_from(ns(crs="EPSG:3765", dsm=dsm)).crs == "EPSG:3765"
+    assert block_from(ns(crs=None, dsm=None)).crs == "EPSG:32633"
