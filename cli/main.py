@@ -13,7 +13,7 @@ import sys
 from typing import Callable
 
 from ..core.errors import describe, fault_line, is_user_fault
-from . import accuracy, correct, orient, plan, simulate, water
+from . import accuracy, correct, info, orient, plan, simulate, water
 from .flags import Formatter
 
 PROG = "bathywarp"
@@ -66,7 +66,7 @@ Run 'bathywarp VERB --help' for the manual of a verb.
 VERBS: list[Callable[[argparse._SubParsersAction], None]] = [
     plan.add_theory, plan.add_index, simulate.add_simulate, correct.add_warp, correct.add_dsm, correct.add_correct,
     accuracy.add_calibrate, accuracy.add_evaluate, accuracy.add_compare,
-    orient.add_sfm, orient.add_reorient, water.add_water_level]
+    orient.add_sfm, orient.add_reorient, info.add_info, water.add_water_level]
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
