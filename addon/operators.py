@@ -2,7 +2,8 @@
 
 Each operator checks its input, calls the core through :mod:`.convert`, and reports
 problems with ``self.report`` (the message names the file and the problem); the scene
-is left as it was when an operator fails.
+is left as it was when an operator fails. The long ones (the correction, the two
+orientations) run their work as a job (:mod:`.jobs`).
 """
 
 import hashlib
@@ -14,7 +15,7 @@ from bpy.props import EnumProperty, FloatProperty, IntProperty, StringProperty
 
 from ..core.errors import BathywarpError, Cancelled
 from . import convert
-from .jobs import CURRENT, Job
+from .jobs import JobOperator, busy
 from .safety import fail, guarded
 
 
@@ -41,17 +42,19 @@ class BATHYWARP_OT_import_cameras(bpy.types.Operator):
         if not s.cameras_path:
             self.report({"ERROR"}, "choose the cameras: a COLMAP model folder or a Metashape camera XML")
             return {"CANCELLED"}
-        try:
-            block = convert.load_block(s)
-            backgrounds = _backgrounds(block, context)
-        except BathywarpError as exc:
-            return _fail(self, exc)
-        convert.block_to_scene(context.scene, block, backgrounds)
-        convert.block_summary(s, block)
-        for note in block.notes:
-            self.report({"WARNING"}, note)
-        self.report({"INFO"}, f"{len(block.images)} photos, {len(block.cameras)} camera(s), GSD {s.gsd:.3f} m")
+        _block_into_scene(self, context, convert.load_block(s))
         return {"FINISHED"}
+
+
+def _block_into_scene(op, context, block) -> None:
+    """The block's cameras and photos as camera objects (the old ones replaced), its counts into the panel."""
+    s = context.scene.bathywarp
+    backgrounds = _backgrounds(block, context)
+    convert.block_to_scene(context.scene, block, backgrounds)
+    convert.block_summary(s, block)
+    for note in block.notes:
+        op.report({"WARNING"}, note)
+    op.report({"INFO"}, f"{len(block.images)} photos, {len(block.cameras)} camera(s), GSD {s.gsd:.3f} m")
 
 
 def _backgrounds(block, context) -> dict[str, str]:
@@ -213,14 +216,15 @@ class BATHYWARP_OT_set_water_level(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class BATHYWARP_OT_run_correction(bpy.types.Operator):
+class BATHYWARP_OT_run_correction(JobOperator, bpy.types.Operator):
     """Run the iterative refraction correction off the main thread (Esc cancels between photos)"""
 
     bl_idname = "bathywarp.run_correction"
     bl_label = "Run Correction"
 
     out_dir: StringProperty(name="Run folder", description="Default: the panel's")
-    _timer = None
+    cancel_text = "cancelling after the current photo..."
+    cancelled_text = "cancelled; run again to resume"
 
     def _prepare(self, context):
         s = context.scene.bathywarp
@@ -249,73 +253,6 @@ class BATHYWARP_OT_run_correction(bpy.types.Operator):
                                   reference=reference, progress=progress, cancelled=cancelled)
         return work, out
 
-    @guarded
-    def execute(self, context):
-        """Blocking run: for scripts and background mode."""
-        try:
-            work, out = self._prepare(context)
-            report = work(None, None)
-        except BathywarpError as exc:
-            return _fail(self, exc)
-        return self._finish(context, report, out)
-
-    @guarded
-    def invoke(self, context, event):
-        if bpy.app.background:
-            return self.execute(context)
-        if CURRENT["job"] is not None and CURRENT["job"].running:
-            self.report({"ERROR"}, "a correction is already running")
-            return {"CANCELLED"}
-        try:
-            work, out = self._prepare(context)
-        except BathywarpError as exc:
-            return _fail(self, exc)
-        self._out = out
-        CURRENT["job"] = Job(work).start()
-        s = context.scene.bathywarp
-        s.running, s.progress, s.status = True, 0.0, "starting"
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.25, window=context.window)
-        wm.modal_handler_add(self)
-        wm.progress_begin(0, 100)
-        return {"RUNNING_MODAL"}
-
-    def modal(self, context, event):
-        job = CURRENT["job"]
-        s = context.scene.bathywarp
-        if event.type == "ESC" and job is not None and job.running:
-            job.cancel()
-            s.status = "cancelling after the current photo..."
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        s.progress = 100.0 * job.fraction
-        s.status = job.message
-        context.window_manager.progress_update(s.progress)
-        context.workspace.status_text_set(f"Bathywarp: {job.message} ({s.progress:.0f}%)  Esc: cancel")
-        for area in context.screen.areas:
-            if area.type == "VIEW_3D":
-                area.tag_redraw()
-        if job.running:
-            return {"PASS_THROUGH"}
-        self._end(context)
-        if isinstance(job.error, Cancelled):
-            self.report({"WARNING"}, str(job.error))
-            s.status = "cancelled; run again to resume"
-            return {"CANCELLED"}
-        if job.error is not None:
-            s.status = "failed"
-            return _fail(self, job.error)
-        return self._finish(context, job.result, self._out)
-
-    def _end(self, context) -> None:
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        context.workspace.status_text_set(None)
-        context.scene.bathywarp.running = False
-
     def _finish(self, context, report: dict, out: str):
         s = context.scene.bathywarp
         convert.load_run(context.scene, report, out)
@@ -332,20 +269,186 @@ class BATHYWARP_OT_run_correction(bpy.types.Operator):
 
 
 class BATHYWARP_OT_cancel_correction(bpy.types.Operator):
-    """Stop the running correction after the current photo (finished work is kept)"""
+    """Stop the running job: a correction after the current photo (finished work is kept), an orientation
+    after the current stage (nothing is written)"""
 
     bl_idname = "bathywarp.cancel_correction"
     bl_label = "Cancel"
 
     @guarded
     def execute(self, context):
-        job = CURRENT["job"]
-        if job is None or not job.running:
-            self.report({"WARNING"}, "no correction is running")
+        job = busy()
+        if job is None:
+            self.report({"WARNING"}, "nothing is running")
             return {"CANCELLED"}
         job.cancel()
-        context.scene.bathywarp.status = "cancelling after the current photo..."
+        setattr(context.scene.bathywarp, job.status_prop, job.cancel_text)
         return {"FINISHED"}
+
+
+def _use(settings, **values: str) -> None:
+    """An operator's non-empty path properties into the panel's settings (scripts give them, the panel not)."""
+    for name, value in values.items():
+        if value:
+            setattr(settings, name, value)
+
+
+def _scratch(out: str):
+    """A scratch folder beside the output model (feature database, raw models), removed afterwards."""
+    import tempfile
+
+    parent = os.path.dirname(os.path.abspath(out))
+    os.makedirs(parent, exist_ok=True)
+    return tempfile.TemporaryDirectory(prefix=".tmp-orient-", dir=parent, ignore_cleanup_errors=True)
+
+
+def _stop_if(cancelled) -> None:
+    """The adjustment itself cannot stop half-way: a cancel asked for during it ends the job before writing."""
+    if cancelled():
+        raise Cancelled("cancelled after the adjustment, before the model was written: nothing was written")
+
+
+class _Orientation(JobOperator):
+    """Orient Photos and Refine Orientation Through Water: a job writing a COLMAP model, then the model as the
+    block's cameras with each camera's pose change and the report."""
+
+    job_kind = "orientation"
+    status_prop = "orient_status"
+    cancel_text = "cancelling after the current stage (pycolmap stages are not stopped half-way)..."
+    cancelled_text = "cancelled; nothing was written"
+
+    def _finish(self, context, outcome: dict, out: str):
+        s = context.scene.bathywarp
+        report = convert.orientation_report(self.bl_label, out, outcome)
+        s.cameras_path = out
+        _block_into_scene(self, context, convert.load_block(s))
+        markers = convert.show_pose_changes(context.scene, report)
+        text = convert.write_orientation_report(context.scene, report)
+        for note in report["notes"]:
+            self.report({"WARNING"}, note)
+        if markers:
+            what = (f"{markers} pose changes, largest {report['rotation_change_max_deg']:.4f} deg, "
+                    f"{report['centre_change_max_m']:.4f} m")
+        else:
+            what = "poses of plain SfM"
+        s.orient_status = f"{s.image_count} cameras: {what}"
+        self.report({"INFO"}, f"{s.orient_status}; the report is in the text {text.name!r}")
+        return {"FINISHED"}
+
+
+class BATHYWARP_OT_orient_photos(_Orientation, bpy.types.Operator):
+    """Orient the photos by SfM (pycolmap, CPU), georeference them on the camera positions and, through water,
+    adjust them with refraction; load the model as the block's cameras (Esc cancels between stages)"""
+
+    bl_idname = "bathywarp.orient_photos"
+    bl_label = "Orient Photos"
+
+    photos: StringProperty(name="Photos", description="Photos folder (default: the panel's)")
+    positions: StringProperty(name="Positions", description="Camera positions CSV (default: the panel's)")
+    calibration: StringProperty(name="Calibration", description="Camera calibration (default: the panel's)")
+    out_dir: StringProperty(name="Oriented model", description="Output COLMAP model folder (default: the panel's)")
+
+    def _prepare(self, context):
+        s = context.scene.bathywarp
+        _use(s, photos_dir=self.photos, positions_path=self.positions, calibration_path=self.calibration,
+             oriented_dir=self.out_dir)
+        if not s.photos_dir:
+            raise BathywarpError("choose the photos folder")
+        if not s.positions_path:
+            raise BathywarpError("choose the camera positions: a CSV of name,x,y,z[,sigma]")
+        inp = convert.OrientationInputs(context.scene, "oriented_dir")      # says so when scipy is missing
+        from ..core.adjust import position_priors, read_positions
+        from ..core.outputs import check_output
+        from ..core.refraction import check_ior
+        from ..core.reorient import check_water, reorient, update_reconstruction, write_model
+        from ..core.sfm import SfmSettings, load_calibration, run_sfm
+        from ..core.tracks import tracks_from_reconstruction
+
+        water = inp.refraction
+        n = check_ior(inp.ior) if water else None
+        check_output(inp.out, {"--images": inp.photos, "--positions": inp.positions, "--calibration": inp.calibration})
+        positions = read_positions(inp.positions)
+        if water:
+            check_water([v[0] for v in positions.values()], list(positions), inp.water_level)
+        calibration = load_calibration(inp.calibration) if inp.calibration else None
+        adjust_settings = inp.adjust_settings(calibration is None)
+
+        def work(progress, cancelled):
+            with _scratch(inp.out) as scratch:
+                res = run_sfm(inp.photos, positions, scratch, calibration, SfmSettings(features=inp.features),
+                              progress=progress, cancelled=cancelled, positions_source=inp.positions,
+                              calibration_source=inp.calibration)
+            rec, block = res.reconstruction, res.block
+            outcome = {"sfm": res.summary, "notes": res.notes,
+                       "residuals": dict(zip(res.similarity.names, res.similarity.residuals.tolist()))}
+            if water:
+                check_water(block.centres, block.names, inp.water_level)
+                tracks = tracks_from_reconstruction(rec, block, sigma=inp.pixel_sigma)
+                pos, sig = position_priors(block, positions, inp.position_sigma)
+                ro = reorient(block, tracks, inp.water_level, n, pos, sig, adjust_settings, progress=progress)
+                update_reconstruction(rec, ro, tracks)
+                outcome["reorient"] = ro.summary
+            _stop_if(cancelled)
+            write_model(rec, inp.out, block.origin, block.crs, oriented_by="sfm+refraction" if water else "sfm")
+            return outcome
+        return work, inp.out
+
+
+class BATHYWARP_OT_refine_orientation(_Orientation, bpy.types.Operator):
+    """Re-orient the imported block through the water (refraction-aware adjustment of its poses and tie points);
+    the refined model replaces the block's cameras (Esc cancels between stages)"""
+
+    bl_idname = "bathywarp.refine_orientation"
+    bl_label = "Refine Orientation Through Water"
+
+    positions: StringProperty(name="Positions", description="Camera positions CSV (default: the panel's; empty: "
+                              "the cameras' own centres are the datum)")
+    out_dir: StringProperty(name="Refined model", description="Output COLMAP model folder (default: the panel's)")
+
+    def _prepare(self, context):
+        s = context.scene.bathywarp
+        _use(s, positions_path=self.positions, refined_dir=self.out_dir)
+        block = convert.current_block(s)
+        if block is None:
+            block = convert.load_block(s) if s.cameras_path else None
+        if block is None:
+            raise BathywarpError("import the cameras and photos first")
+        if not s.photos_dir:
+            raise BathywarpError("choose the photos folder")
+        inp = convert.OrientationInputs(context.scene, "refined_dir")      # says so when scipy is missing
+        from ..core.adjust import read_positions
+        from ..core.outputs import check_output
+        from ..core.refraction import check_ior
+        from ..core.reorient import check_water, reorient_model
+
+        n = check_ior(inp.ior)
+        check_output(inp.out, {"--images": inp.photos, "--cameras": block.source, "--positions": inp.positions})
+        table = read_positions(inp.positions) if inp.positions else None
+        check_water(block.centres, block.names, inp.water_level)
+        settings = inp.adjust_settings(False)
+
+        def work(progress, cancelled):
+            with _scratch(inp.out) as scratch:
+                staged = os.path.join(scratch, "model")
+                ro, how = reorient_model(block, inp.photos, staged, inp.water_level, n, table, inp.position_sigma,
+                                         settings, inp.features, inp.pixel_sigma, progress=progress,
+                                         cancelled=cancelled)
+                _stop_if(cancelled)
+                _move_model(staged, inp.out)
+            return {"reorient": ro.summary, "tie_points_from": how, "notes": []}
+        return work, inp.out
+
+
+def _move_model(staged: str, out: str) -> None:
+    """The finished model ``staged`` written as ``out`` (the core's atomic replace), its georeference kept."""
+    import pycolmap
+
+    from ..core.atomic import read_json
+    from ..core.io_colmap import GEOREF_FILE
+    from ..core.reorient import write_model
+
+    meta = read_json(os.path.join(staged, GEOREF_FILE))
+    write_model(pycolmap.Reconstruction(staged), out, meta["origin"], meta.get("crs"), meta.get("oriented_by"))
 
 
 class BATHYWARP_OT_load_run(bpy.types.Operator):
@@ -595,6 +698,7 @@ class BATHYWARP_OT_accuracy_report(bpy.types.Operator):
 
 CLASSES = (BATHYWARP_OT_import_cameras, BATHYWARP_OT_import_dsm, BATHYWARP_OT_add_water_plane,
            BATHYWARP_OT_set_water_level, BATHYWARP_OT_run_correction, BATHYWARP_OT_cancel_correction,
+           BATHYWARP_OT_orient_photos, BATHYWARP_OT_refine_orientation,
            BATHYWARP_OT_load_run, BATHYWARP_OT_show_iteration, BATHYWARP_OT_cross_section, BATHYWARP_OT_export,
            BATHYWARP_OT_import_checkpoints, BATHYWARP_OT_calibrate_cf, BATHYWARP_OT_apply_cf,
            BATHYWARP_OT_accuracy_report)

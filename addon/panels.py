@@ -25,6 +25,55 @@ class BATHYWARP_PT_block(_Panel, bpy.types.Panel):
             box.label(text=f"origin {s.origin[0]:.2f}, {s.origin[1]:.2f}, {s.origin[2]:.2f}")
             if s.crs:
                 box.label(text=f"CRS {s.crs[:40]}")
+        _draw_orientation(col, s)
+
+
+def _draw_job(col, s, kind: str, status: str, operators) -> None:
+    """While this kind of job runs (the correction's is the default), its progress and Cancel; else its operators
+    and its last status."""
+    if s.running and (s.job_kind == "orientation") == (kind == "orientation"):
+        col.progress(factor=s.progress / 100.0, text=getattr(s, status))
+        col.operator("bathywarp.cancel_correction", icon="CANCEL")
+        return
+    for idname, icon in operators:
+        col.operator(idname, icon=icon)
+    if getattr(s, status):
+        col.label(text=getattr(s, status))
+
+
+def _draw_orientation(col, s) -> None:
+    """Orient Photos (SfM) and Refine Orientation Through Water, their progress and their report."""
+    import json
+
+    from .convert import REPORT_TEXT, orientation_lines
+
+    col.separator()
+    col.label(text="Orientation through water (Water panel: level, index)")
+    col.prop(s, "positions_path")
+    col.prop(s, "calibration_path")
+    col.prop(s, "orient_refraction")
+    row = col.row(align=True)
+    row.prop(s, "matching", text="")
+    row.prop(s, "max_features")
+    row = col.row(align=True)
+    row.prop(s, "feature_size")
+    if s.matching == "spatial":
+        row.prop(s, "neighbours")
+    row = col.row(align=True)
+    row.prop(s, "position_sigma")
+    row.prop(s, "pixel_sigma")
+    col.prop(s, "oriented_dir")
+    col.prop(s, "refined_dir")
+    _draw_job(col, s, "orientation", "orient_status", (("bathywarp.orient_photos", "CON_CAMERASOLVER"),
+                                                       ("bathywarp.refine_orientation", "MOD_OCEAN")))
+    if s.orient_report:
+        report = json.loads(s.orient_report)
+        box = col.box()
+        for line in orientation_lines(report)[:12]:
+            box.label(text=line)
+        if "largest" in report:
+            box.prop(s, "pose_colour_by", expand=True)
+        box.label(text=f"per camera: the text {REPORT_TEXT!r}")
 
 
 class BATHYWARP_PT_dsm(_Panel, bpy.types.Panel):
@@ -95,14 +144,8 @@ class BATHYWARP_PT_correction(_Panel, bpy.types.Panel):
             sub.prop(s, "resume_with")
         col.prop(s, "out_dir")
         col.prop(s, "reference_path")
-        if s.running:
-            col.progress(factor=s.progress / 100.0, text=s.status)
-            col.operator("bathywarp.cancel_correction", icon="CANCEL")
-        else:
-            col.operator("bathywarp.run_correction", icon="PLAY")
-            col.operator("bathywarp.load_run", icon="FILE_FOLDER")
-            if s.status:
-                col.label(text=s.status)
+        _draw_job(col, s, "correction", "status", (("bathywarp.run_correction", "PLAY"),
+                                                   ("bathywarp.load_run", "FILE_FOLDER")))
 
 
 class BATHYWARP_UL_iterations(bpy.types.UIList):

@@ -6,6 +6,13 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
 
 from ..core.settings import DEFAULTS
 
+#: Paths may be relative to the .blend ("//"): Blender 5.0 and later want that said (4.2 knows no such option).
+PATH = {"options": {"PATH_SUPPORTS_BLEND_RELATIVE"}} \
+    if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties else {}
+
+#: Settings that show a run's state, not the user's choices: the guard (.safety) leaves them as a run ended.
+RUN_STATE = frozenset({"running", "progress", "status", "orient_status", "job_kind"})
+
 
 def _water_presets(self, context):
     from ..core.presets import water_presets
@@ -33,6 +40,12 @@ def _on_colour_mode(self, context) -> None:
     recolour_iterations(context.scene)
 
 
+def _on_pose_colour(self, context) -> None:
+    from .convert import recolour_pose_changes
+
+    recolour_pose_changes(context.scene)
+
+
 def _on_water_level(self, context) -> None:
     from .convert import water_level_changed
 
@@ -49,22 +62,55 @@ class BATHYWARP_PG_iteration(bpy.types.PropertyGroup):
     valid_share: FloatProperty(name="Coverage", subtype="FACTOR")
     rmse: FloatProperty(name="Seabed RMSE", unit="LENGTH", precision=4, default=-1.0)
     me: FloatProperty(name="Seabed ME", unit="LENGTH", precision=4)
-    dsm_path: StringProperty(name="DSM", subtype="FILE_PATH")
+    dsm_path: StringProperty(name="DSM", subtype="FILE_PATH", **PATH)
 
 
 class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
     # Block
-    cameras_path: StringProperty(name="Cameras", subtype="FILE_PATH",
+    cameras_path: StringProperty(name="Cameras", subtype="FILE_PATH", **PATH,
                                  description="COLMAP model folder or Metashape camera XML")
-    photos_dir: StringProperty(name="Photos", subtype="DIR_PATH", description="Folder of the original photos")
+    photos_dir: StringProperty(name="Photos", subtype="DIR_PATH", **PATH, description="Folder of the original photos")
     image_count: IntProperty(name="Photos")
     camera_count: IntProperty(name="Cameras")
     gsd: FloatProperty(name="GSD", unit="LENGTH", precision=4)
     origin: bpy.props.FloatVectorProperty(name="Origin", size=3, precision=3,
                                           description="Offset subtracted from the block's coordinates on import")
     crs: StringProperty(name="CRS")
+    # Orientation (Block panel): Orient Photos (SfM) and Refine Orientation Through Water; the command line's defaults
+    positions_path: StringProperty(name="Positions", subtype="FILE_PATH", **PATH,
+                                   description="Camera positions, CSV name,x,y,z[,sigma]: names relative to the "
+                                   "photos folder, coordinates in the block's frame (metres, Z up)")
+    calibration_path: StringProperty(name="Calibration", subtype="FILE_PATH", **PATH,
+                                     description="Pre-calibrated camera held fixed (COLMAP model, cameras.txt / "
+                                     "cameras.bin, Metashape XML); empty: self-calibrate (refraction biases it)")
+    orient_refraction: BoolProperty(name="Adjust through water", default=True,
+                                    description="After SfM, the refraction-aware adjustment at the Water panel's "
+                                    "level and index")
+    oriented_dir: StringProperty(name="Oriented model", subtype="DIR_PATH", **PATH, default="//bathywarp_oriented/",
+                                 description="COLMAP model folder Orient Photos writes (replaced)")
+    refined_dir: StringProperty(name="Refined model", subtype="DIR_PATH", **PATH, default="//bathywarp_refined/",
+                                description="COLMAP model folder Refine Orientation Through Water writes (replaced)")
+    position_sigma: FloatProperty(name="Position sigma", default=0.02, min=1e-4, unit="LENGTH", precision=3,
+                                  description="Standard deviation of a camera position without its own sigma")
+    pixel_sigma: FloatProperty(name="Pixel sigma", default=0.5, min=0.01, max=10.0, precision=2,
+                               description="Standard deviation of a tie-point measurement (px)")
+    matching: EnumProperty(name="Matching", default="auto", items=[
+        ("auto", "Auto", "Exhaustive up to 40 photos, spatial above"),
+        ("exhaustive", "Exhaustive", "Every pair of photos"),
+        ("spatial", "Spatial", "Each photo with its nearest neighbours by position")])
+    neighbours: IntProperty(name="Neighbours", default=20, min=1, max=200, description="Neighbours in spatial matching")
+    max_features: IntProperty(name="Features", default=8192, min=64, max=65536, description="SIFT features per photo")
+    feature_size: IntProperty(name="Feature size (px)", default=3200, min=320, max=20000,
+                              description="Photos are scaled to this long side for SIFT (3200: a 20 MP photo at "
+                              "about 7 MP)")
+    orient_status: StringProperty(name="Orientation status")
+    orient_report: StringProperty(name="Orientation report", description="The last orientation's report, as JSON")
+    pose_colour_by: EnumProperty(name="Colour cameras by", update=_on_pose_colour, items=[
+        ("rotation", "Rotation", "Each camera's rotation change, degrees"),
+        ("centre", "Centre", "Each camera's centre shift, metres")])
     # DSM
-    dsm_path: StringProperty(name="DSM", subtype="FILE_PATH", description="GeoTIFF, ESRI ASCII grid, PLY or XYZ")
+    dsm_path: StringProperty(name="DSM", subtype="FILE_PATH", **PATH,
+                             description="GeoTIFF, ESRI ASCII grid, PLY or XYZ")
     dsm_object: PointerProperty(name="DSM mesh", type=bpy.types.Object)
     max_vertices: IntProperty(name="Max vertices", default=2_000_000, min=1000,
                               description="Decimate larger rasters to about this many vertices")
@@ -98,15 +144,16 @@ class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
     dsm_source: EnumProperty(name="DSM source", default=DEFAULTS["dsm_source"], items=[
         ("embedded", "Embedded matcher", "Bathywarp's own dense matcher builds every iteration's DSM"),
         ("external", "External", "Stop after each iteration's photos; rebuild the DSM elsewhere")])
-    resume_with: StringProperty(name="External DSM", subtype="FILE_PATH",
+    resume_with: StringProperty(name="External DSM", subtype="FILE_PATH", **PATH,
                                 description="The DSM you built for the iteration the run waits for")
-    out_dir: StringProperty(name="Run folder", subtype="DIR_PATH", default="//bathywarp_run/")
-    reference_path: StringProperty(name="Reference", subtype="FILE_PATH",
+    out_dir: StringProperty(name="Run folder", subtype="DIR_PATH", **PATH, default="//bathywarp_run/")
+    reference_path: StringProperty(name="Reference", subtype="FILE_PATH", **PATH,
                                    description="A true / surveyed surface to colour and report against")
     # Run state (set by the running job)
     running: BoolProperty(name="Running", default=False)
     progress: FloatProperty(name="Progress", subtype="PERCENTAGE", min=0.0, max=100.0, precision=0)
     status: StringProperty(name="Status")
+    job_kind: StringProperty(name="Running job", description="What the running job is (correction, orientation)")
     # Iterations
     iterations_done: CollectionProperty(type=BATHYWARP_PG_iteration)
     iteration_index: IntProperty(name="Selected iteration")
@@ -122,16 +169,16 @@ class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
     exaggeration: FloatProperty(name="Vertical exaggeration", default=5.0, min=1.0, max=100.0)
     section_spacing: FloatProperty(name="Sample spacing", unit="LENGTH", default=0.0, min=0.0,
                                    description="0: the DSM's cell size")
-    section_png: StringProperty(name="Plot", subtype="FILE_PATH", default="//cross_section.png")
+    section_png: StringProperty(name="Plot", subtype="FILE_PATH", **PATH, default="//cross_section.png")
     # Accuracy (check points, correction factor, report)
-    checkpoints_path: StringProperty(name="Check points", subtype="FILE_PATH", description="CSV: id, x, y, z")
+    checkpoints_path: StringProperty(name="Check points", subtype="FILE_PATH", **PATH, description="CSV: id, x, y, z")
     checkpoints_object: PointerProperty(name="Check point object", type=bpy.types.Object)
     cf_trials: IntProperty(name="Trials", default=1000, min=10, max=100000)
     cf_train_fraction: FloatProperty(name="Training share", default=0.5, min=0.1, max=0.9, subtype="FACTOR")
     cf_result: StringProperty(name="Calibration", description="The last calibration, as JSON")
-    report_path: StringProperty(name="Report", subtype="FILE_PATH", default="//bathywarp_report.html")
+    report_path: StringProperty(name="Report", subtype="FILE_PATH", **PATH, default="//bathywarp_report.html")
     # Export
-    export_dir: StringProperty(name="Export to", subtype="DIR_PATH", default="//bathywarp_export/")
+    export_dir: StringProperty(name="Export to", subtype="DIR_PATH", **PATH, default="//bathywarp_export/")
 
 
 CLASSES = (BATHYWARP_PG_iteration, BATHYWARP_PG_settings)

@@ -4,6 +4,9 @@
 settings and the names of the data-blocks an operator may create; when the
 operator raises, or ends ``{"CANCELLED"}``, the settings are put back and the new
 data-blocks removed. The reported line is the CLI's (:func:`core.errors.fault_line`).
+The run state (:data:`.props.RUN_STATE`: running, progress, status lines) is not put
+back: it shows how the operator ended. A long operator's last step (its result into
+Blender data, after its job ended) goes through :func:`run_guarded` on its own.
 """
 from __future__ import annotations
 
@@ -13,8 +16,9 @@ import traceback
 import bpy
 
 from ..core.errors import fault_line, is_user_fault
+from .props import RUN_STATE
 
-_DATA = ("objects", "meshes", "curves", "materials", "images", "collections", "cameras")
+_DATA = ("objects", "meshes", "curves", "materials", "images", "collections", "cameras", "texts")
 
 
 def fail(op: bpy.types.Operator, exc: BaseException) -> set[str]:
@@ -29,7 +33,8 @@ def _settings(scene: bpy.types.Scene) -> dict:
     s = scene.bathywarp
     out = {}
     for prop in s.bl_rna.properties:
-        if prop.identifier == "rna_type" or prop.is_readonly or prop.type == "COLLECTION":
+        if prop.identifier in RUN_STATE or prop.identifier == "rna_type" or prop.is_readonly \
+                or prop.type == "COLLECTION":
             continue
         value = getattr(s, prop.identifier)
         out[prop.identifier] = tuple(value) if getattr(prop, "is_array", False) else value
@@ -57,7 +62,8 @@ def _restore(scene: bpy.types.Scene, snap: tuple[dict, dict]) -> None:
             pass
 
 
-def _run(op: bpy.types.Operator, context: bpy.types.Context, call) -> set[str]:
+def run_guarded(op: bpy.types.Operator, context: bpy.types.Context, call) -> set[str]:
+    """``call()`` under the guard: on an exception or ``{"CANCELLED"}`` the scene as it was before."""
     snap = _snapshot(context.scene)
     try:
         result = call()
@@ -77,10 +83,10 @@ def guarded(method):
     if method.__name__ == "invoke":
         @functools.wraps(method)
         def invoke(self, context, event):
-            return _run(self, context, lambda: method(self, context, event))
+            return run_guarded(self, context, lambda: method(self, context, event))
         return invoke
 
     @functools.wraps(method)
     def execute(self, context):
-        return _run(self, context, lambda: method(self, context))
+        return run_guarded(self, context, lambda: method(self, context))
     return execute
