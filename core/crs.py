@@ -303,6 +303,13 @@ def transform_points(points: ArrayLike, src: CrsLike, dst: CrsLike,
     return out
 
 
+def block_origin(centres: ArrayLike) -> NDArray[np.float64]:
+    """A georeferenced block's local origin: the median centre rounded to 100 m in X and Y, Z 0
+    (heights stay as they are, so water levels are given in the working CRS's heights)."""
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    return np.array([np.round(np.median(c[:, 0]), -2), np.round(np.median(c[:, 1]), -2), 0.0])
+
+
 def polar_rotation(m: ArrayLike) -> NDArray[np.float64]:
     """The rotation of the polar decomposition m = R·S (S symmetric positive), for (…, 3, 3)."""
     u, _, vt = np.linalg.svd(np.asarray(m, dtype=np.float64))

@@ -300,7 +300,7 @@ def _georeference(path: str, centres: np.ndarray, rots: np.ndarray, ref_text: st
         vertical = next((c.name for c in work.sub_crs_list[1:]), None) if work.is_compound else None
     except SettingsError as exc:
         raise InputError(path, f"cameras are in geocentric (ECEF) coordinates (a georeferenced chunk): {exc}") from None
-    origin = np.array([np.round(np.median(out_c[:, 0]), -2), np.round(np.median(out_c[:, 1]), -2), 0.0])
+    origin = crsmod.block_origin(out_c)
     why = why.replace("block", "chunk")
     note = (f"cameras taken from geocentric coordinates ({ecef.name}) into {name} ({why}); heights "
             f"{'of ' + vertical if vertical else 'ellipsoidal'}; origin ({origin[0]:.0f}, {origin[1]:.0f}, 0) "

@@ -12,6 +12,7 @@ from .io_asciigrid import read_ascii_grid
 from .io_colmap import is_colmap_model, read_colmap
 from .io_geotiff import read_geotiff
 from .io_metashape import is_metashape_xml, read_metashape_xml
+from .io_opensfm import find_reconstruction, read_opensfm
 from .io_pointcloud import auto_cell, rasterise_median, read_points
 from .limits import DEFAULT_MAX_CELLS
 from .raster import Raster
@@ -21,29 +22,39 @@ DSM_SUFFIXES = (".tif", ".tiff", ".asc", ".ply", ".xyz", ".txt", ".csv")
 
 def load_cameras(path: str | os.PathLike[str], photos: str | os.PathLike[str] | None = None,
                  crs: object = None, dsm_crs: object = None) -> Block:
-    """A COLMAP model folder (binary or text, or a folder holding ``sparse/0``) or a Metashape XML.
+    """A COLMAP model folder (binary or text, or a folder holding ``sparse/0``), a Metashape XML, or an
+    OpenSfM reconstruction (an ODM project folder, an OpenSfM dataset folder, ``reconstruction.json``).
 
     With ``photos``, every image must exist in that folder (the error lists the missing ones).
     A georeferenced Metashape XML (geocentric cameras) is taken into a projected working CRS:
     ``crs`` (EPSG code, WKT or PROJ string) when given, else ``dsm_crs`` when projected, else
     the chunk's own when projected, else the UTM zone of the block's centre
-    (:func:`~bathywarp.core.io_metashape.read_metashape_xml`). COLMAP models keep their CRS.
+    (:func:`~bathywarp.core.io_metashape.read_metashape_xml`); so is an OpenSfM topocentric
+    reconstruction, the ODM project's CRS serving as the chunk's
+    (:func:`~bathywarp.core.io_opensfm.read_opensfm`). COLMAP models keep their CRS.
     """
     path = os.fspath(path)
     if os.path.isdir(path):
         candidates = [path, os.path.join(path, "sparse", "0"), os.path.join(path, "sparse"), os.path.join(path, "0")]
         model = next((c for c in candidates if is_colmap_model(c)), None)
-        if model is None:
-            raise InputError(path, "folder holds no COLMAP model (cameras/images .bin or .txt)")
-        block = read_colmap(model)
+        if model is None and find_reconstruction(path) is not None:
+            block = read_opensfm(path, crs=crs, dsm_crs=dsm_crs)
+        elif model is None:
+            raise InputError(path, "folder holds no COLMAP model (cameras/images .bin or .txt) nor OpenSfM "
+                             "reconstruction (reconstruction.json, opensfm/reconstruction.json)")
+        else:
+            block = read_colmap(model)
     elif os.path.isfile(path) and path.lower().endswith(".xml"):
         if not is_metashape_xml(path):
             raise InputError(path, "XML is not a Metashape camera export (<document><chunk>...)")
         block = read_metashape_xml(path, crs=crs, dsm_crs=dsm_crs)
+    elif os.path.isfile(path) and path.lower().endswith(".json"):
+        block = read_opensfm(path, crs=crs, dsm_crs=dsm_crs)
     elif not os.path.exists(path):
         raise InputError(path, "cameras file or folder does not exist")
     else:
-        raise InputError(path, "unknown cameras format: give a COLMAP model folder or a Metashape .xml")
+        raise InputError(path, "unknown cameras format: give a COLMAP model folder, a Metashape .xml or an "
+                         "OpenSfM reconstruction.json (or its ODM project folder)")
     return block.with_photos(photos) if photos is not None else block
 
 
