@@ -208,8 +208,8 @@ def add_correct(sub: argparse._SubParsersAction) -> None:
                         "SIFT tie points triangulated with the poses held), kept in OUT/reorient/; retriangulate: "
                         "orient each iteration's corrected photos afresh (SIFT tie points, straight adjustment; "
                         "OUT/iter_kk/poses/) and use those poses from then on; none: the poses as given. auto "
-                        "(default): ba for a model of plain 'bathywarp sfm' over the wet photos, none otherwise "
-                        "(poses already adjusted through the water, or from elsewhere)")
+                        "(default): retriangulate for a model that 'bathywarp sfm' or 'bathywarp reorient' wrote (the "
+                        "best seabed on the benchmark blocks), none for poses from elsewhere")
     p.add_argument("--positions", metavar="CSV",
                    help="with --reorient ba or retriangulate: camera positions name,x,y,z[,sigma] as the datum "
                         "(default: the given camera centres)")
@@ -246,7 +246,11 @@ def _run_correct(args: argparse.Namespace) -> dict:
     validate(block, settings, {"--dsm": args.dsm, "--resume-with": args.resume_with, "--reference": args.reference},
              args.max_pixels, args.max_cells)
     check_out(args, block, args.out, **{"--positions": args.positions})
-    positions = read_positions(args.positions) if args.positions else None
+    positions = None
+    if args.positions:
+        from ..core.adjust import read_positions
+
+        positions = read_positions(args.positions)
     reference, provisional, resume_with = (load_dsm_for(p, args, block.origin) if p else None
                                            for p in (args.reference, args.dsm, args.resume_with))
     rep = run_correction(block, args.out, settings, provisional_dsm=provisional, resume_with=resume_with,

@@ -19,6 +19,9 @@ from .atomic import umask
 from .errors import BathywarpError, InputError
 
 GEOREF_FILE = "bathywarp_georef.json"
+#: Where a model's poses came from, as ``bathywarp_georef.json`` records it: plain SfM (straight rays
+#: over the wet photos), SfM with the refraction-aware adjustment, or ``bathywarp reorient``.
+ORIENTED_BY = ("sfm", "sfm+refraction", "reorient")
 
 
 def is_colmap_model(path: str | os.PathLike[str]) -> bool:
@@ -100,3 +103,24 @@ def write_colmap(block: Block, path: str | os.PathLike[str], binary: bool = True
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def oriented_by(block: Block) -> str | None:
+    """Where the block's poses came from (:data:`ORIENTED_BY`), when Bathywarp wrote its COLMAP model; else None."""
+    meta = os.path.join(block.source or "", GEOREF_FILE)
+    if not (block.source and os.path.isdir(block.source) and os.path.isfile(meta)):
+        return None
+    try:
+        with open(meta, encoding="utf-8") as fh:
+            value = json.load(fh).get("oriented_by")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return value if value in ORIENTED_BY else None
+
+
+def default_reorient(block: Block) -> str:
+    """What ``correct --reorient auto`` does with these poses: ``retriangulate`` for poses Bathywarp
+    estimated (``sfm``, with or without the adjustment, and ``reorient``: the best seabed on the
+    benchmark blocks, README and ``bench/accuracy.py --poses sfm``), ``none`` for poses from
+    anywhere else (used as given)."""
+    return "retriangulate" if oriented_by(block) is not None else "none"

@@ -157,11 +157,12 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
 
 
 def _reorient_first(run: _Run) -> None:
-    """``ba``: the block re-oriented through the water (read back on a rerun); ``retriangulate``: the datum."""
-    from .reorient import reoriented_block
-
+    """``ba``: the block re-oriented through the water (read back on a rerun); ``retriangulate``: the datum.
+    (scipy and pycolmap are imported only here: the plain loop needs neither.)"""
     s = run.settings
     if s.reorient == "ba":
+        from .reorient import reoriented_block
+
         check_cancel(run.cancelled, "the re-orientation")
         photos = _photos_root(run.block)
         if photos is None:

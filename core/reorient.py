@@ -25,7 +25,7 @@ from .atomic import umask, write_json
 from .block import Block
 from .camera import project
 from .errors import InputError, SettingsError
-from .io_colmap import GEOREF_FILE
+from .io_colmap import GEOREF_FILE, ORIENTED_BY, default_reorient, oriented_by  # noqa: F401 (re-exported)
 from .progress import CancelCheck, Progress, no_progress
 from .tracks import FeatureSettings, Tracks, tracks_from_reconstruction, triangulate_known
 from .twomedia import project_two_media
@@ -36,9 +36,6 @@ MIN_SEABED, MIN_SEABED_SHARE = 10, 0.005
 REORIENT_SETTINGS = AdjustSettings(refraction=True, loss="soft_l1", f_scale=3.0)
 #: The straight adjustment of :func:`retriangulate` (corrected photos see the seabed as if dry).
 RETRIANGULATE_SETTINGS = AdjustSettings(refraction=False, loss="soft_l1", f_scale=3.0)
-#: Where a model's poses came from, as ``bathywarp_georef.json`` records it: plain SfM (straight rays
-#: over the wet photos), SfM with the refraction-aware adjustment, or ``bathywarp reorient``.
-ORIENTED_BY = ("sfm", "sfm+refraction", "reorient")
 
 
 @dataclass(frozen=True)
@@ -234,27 +231,6 @@ def reoriented_block(block: Block, photos: str, model: str, water_level: float, 
         summary = {**result.summary, "tie_points_from": how}
         write_json(os.path.join(model, "reorient.json"), summary)
     return load_cameras(model, photos), summary
-
-
-def oriented_by(block: Block) -> str | None:
-    """Where the block's poses came from (:data:`ORIENTED_BY`), when Bathywarp wrote its COLMAP model; else None."""
-    from .atomic import read_json
-
-    meta = os.path.join(block.source or "", GEOREF_FILE)
-    if not (block.source and os.path.isfile(meta)):
-        return None
-    try:
-        value = read_json(meta).get("oriented_by")
-    except (OSError, ValueError, AttributeError):
-        return None
-    return value if value in ORIENTED_BY else None
-
-
-def default_reorient(block: Block) -> str:
-    """What ``correct --reorient auto`` does with these poses: ``ba`` for poses of plain SfM over the
-    wet photos (measured best: README, bench/accuracy.py ``--poses sfm``), ``none`` for poses
-    already adjusted through the water and for poses from anywhere else (used as given)."""
-    return "ba" if oriented_by(block) == "sfm" else "none"
 
 
 def retriangulate(block: Block, photos: str, work: str, water_level: float,

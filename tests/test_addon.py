@@ -114,8 +114,8 @@ def test_built_zip_installs_and_enables_as_a_real_extension(tmp_path, sim_block)
     # Blender started again: the extension's wheel folder comes first on sys.path, as in a Blender with its own Python.
     out = run_blender_python(prelude + f"""
     mod = addon_utils.enable(name, default_set=True, handle_error=None)
-    import cv2, imagecodecs, numpy, pycolmap, pyproj, tifffile
-    files = {{m.__name__: m.__file__ for m in (cv2, imagecodecs, numpy, pycolmap, pyproj, tifffile)}}
+    import cv2, imagecodecs, numpy, pycolmap, pyproj, scipy, tifffile
+    files = {{m.__name__: m.__file__ for m in (cv2, imagecodecs, numpy, pycolmap, pyproj, scipy, tifffile)}}
     utm = pyproj.CRS.from_epsg(32633).name
     index = cli(mod, "index", "--salinity", "35", "--temperature", "20", "--json")
     D = {sim_block!r}
@@ -128,7 +128,7 @@ def test_built_zip_installs_and_enables_as_a_real_extension(tmp_path, sim_block)
     """, env={"BLENDER_USER_RESOURCES": user})
     assert out["file"].startswith(user) and out["op_file"].startswith(user)
     wheels = os.path.join(user, "extensions", ".local", "lib", out["python"], "site-packages")
-    for m in ("cv2", "imagecodecs", "pycolmap", "pyproj", "tifffile"):   # the zip's wheels for this Python
+    for m in ("cv2", "imagecodecs", "pycolmap", "pyproj", "scipy", "tifffile"):   # the zip's wheels for this Python
         assert out["files"][m].startswith(wheels), out["files"]
     assert out["utm"] == "WGS 84 / UTM zone 33N"                      # pyproj's proj.db came with its wheel
     assert not out["files"]["numpy"].startswith(user)                 # Blender's own numpy, never bundled

@@ -90,12 +90,17 @@ def test_auto_reorients_plain_sfm_poses_and_leaves_adjusted_ones(plain, tmp_path
 
     root, _ = plain
     block = load_cameras(str(root / "plain"), str(root / "wet"))
-    assert oriented_by(block) == "sfm" and default_reorient(block) == "ba"
+    assert oriented_by(block) == "sfm" and default_reorient(block) == "retriangulate"
     rep, _ = _correct(run_cli, root, tmp_path / "auto", "--iterations", "1")
-    assert rep["settings"]["reorient"] == "ba" and rep["reorient"]["seabed_points"] > 0
-    adjusted = load_cameras(str(tmp_path / "auto" / "reorient"), str(root / "wet"))
-    assert oriented_by(adjusted) == "reorient" and default_reorient(adjusted) == "none"
-    code, _, err = run_cli("correct", "--images", str(root / "wet"), "--cameras", str(tmp_path / "auto" / "reorient"),
+    assert rep["settings"]["reorient"] == "retriangulate" and rep["iterations"][1]["reorient"]["tie_points"] > 100
+    _correct(run_cli, root, tmp_path / "ba", "--iterations", "1", "--reorient", "ba")
+    adjusted = load_cameras(str(tmp_path / "ba" / "reorient"), str(root / "wet"))
+    assert oriented_by(adjusted) == "reorient" and default_reorient(adjusted) == "retriangulate"
+    from bathywarp.core.io_colmap import write_colmap
+
+    write_colmap(read_colmap(str(root / "plain")), str(tmp_path / "given"))       # poses from elsewhere
+    assert default_reorient(load_cameras(str(tmp_path / "given"))) == "none"
+    code, _, err = run_cli("correct", "--images", str(root / "wet"), "--cameras", str(tmp_path / "given"),
                            "--water-level", "0", "--ior", str(N), "--positions", str(root / "positions.csv"),
                            "--out", str(tmp_path / "refused"))
     assert code == 2 and "--positions" in err and "auto chose none" in err
