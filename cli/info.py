@@ -74,7 +74,7 @@ def summary(info: dict) -> list[str]:
     crs = f"EPSG:{info['crs']}" if info.get("crs") is not None else (info.get("crs_text") or "none")
     lines = [f"{info['path']}: {kind}, {info['format']}", f"  CRS: {crs}"]
     if kind == "dsm":
-        dx, dy = info["cell"]
+        dx, dy = info["cell"] if isinstance(info["cell"], list) else (info["cell"], info["cell"])
         lines += [f"  size: {info['width']} x {info['height']} cells of {dx:g} x {dy:g}",
                   f"  extent: {_box(info['extent'])}",
                   f"  heights: {_range(info['z_range'])}",
@@ -88,8 +88,8 @@ def summary(info: dict) -> list[str]:
                          f"{m['images']} photo(s)")
         lines += [f"  centres: {_box(info['extent'])}, mean height {_g(info['mean_height'])}",
                   "  origin: " + " ".join(f"{v:.3f}" for v in info["origin"])]
-        for c in info.get("centres", []):
-            lines.append(f"    {c['name']} {c['x']:.3f} {c['y']:.3f} {c['z']:.3f}")
+        for name, (x, y, z) in (info.get("centres") or {}).items():
+            lines.append(f"    {name} {x:.3f} {y:.3f} {z:.3f}")
     elif kind in ("checkpoints", "points"):
         lines += [f"  {info['count']} point(s)", f"  extent: {_box(info['extent'])}",
                   f"  heights: {_range(info['z_range'])}"]

@@ -149,9 +149,13 @@ def _dsm(path: str, max_cells: int) -> dict[str, Any]:
     valid = raster.valid
     z = raster.data[valid]
     nodata = raster.nodata
+    xmin, xmax, ymin, ymax = (float(v) for v in raster.extent)
     return {"format": fmt, "crs": _epsg(raster.crs, notes), "crs_text": raster.crs,
-            "width": int(cols), "height": int(rows), "cell": [raster.dx, raster.dy],
-            "extent": [float(v) for v in raster.extent],
+            "width": int(cols), "height": int(rows),
+            "cell": float(raster.dx) if abs(raster.dx - raster.dy) <= 1e-12 * raster.dx else [raster.dx, raster.dy],
+            "bounds": [xmin, ymin, xmax, ymax], "cells": int(rows * cols), "valid_cells": int(valid.sum()),
+            "z_min": _num(z.min()) if z.size else None, "z_max": _num(z.max()) if z.size else None,
+            "extent": [xmin, xmax, ymin, ymax],
             "z_range": [_num(z.min()), _num(z.max())] if z.size else [None, None],
             "valid_share": float(valid.mean()),
             "nodata": None if nodata is None else (_num(nodata) if math.isfinite(nodata) else str(nodata)),
@@ -223,10 +227,12 @@ def _cameras(path: str, centres: bool) -> dict[str, Any]:
     out = {"format": fmt, "crs": _epsg(block.crs, notes), "crs_text": block.crs,
            "cameras": len(block.cameras), "images": len(block.images), "camera_models": models,
            "extent": extent, "mean_height": _num(xyz[:, 2].mean()) if len(xyz) else None,
-           "origin": [float(v) for v in origin], "notes": notes}
+           "origin": [float(v) for v in origin], "frame": {"crs": block.crs, "epsg": _epsg(block.crs, []),
+                                                           "origin": [float(v) for v in origin]},
+           "notes": notes}
     if centres:
-        out["centres"] = [{"name": im.name, "x": float(c[0]), "y": float(c[1]), "z": float(c[2])}
-                          for im, c in zip(block.images, xyz)]
+        # image name -> [x, y, z] in the working frame (origin added back), z in the input's vertical datum
+        out["centres"] = {im.name: [float(c[0]), float(c[1]), float(c[2])] for im, c in zip(block.images, xyz)}
     return out
 
 
@@ -239,6 +245,7 @@ def _checkpoints(path: str) -> dict[str, Any]:
     notes = list(cp.notes)
     extent, z_range = _extent(cp.xyz)
     out = {"format": "check points", "crs": _epsg(cp.crs, notes), "crs_text": cp.crs, "count": len(cp),
+           "points": [[str(i), *(float(v) for v in p)] for i, p in zip(cp.ids, cp.xyz)],
            "extent": extent, "z_range": z_range, "ids": list(cp.ids), "notes": notes}
     columns = getattr(cp, "columns", None)
     if columns is not None:
@@ -265,7 +272,8 @@ def _points(path: str) -> dict[str, Any]:
         fmt = "XYZ text"
         count, lo, hi = _stream(iter_xyz(path))
         notes.append("every line read (text has no header with the count and bounds)")
-    return {"format": fmt, "crs": None, "count": int(count),
+    return {"format": fmt, "crs": None, "count": int(count), "points": int(count),
+            "bounds": [_num(lo[0]), _num(lo[1]), _num(hi[0]), _num(hi[1])],
             "extent": [_num(lo[0]), _num(hi[0]), _num(lo[1]), _num(hi[1])], "z_range": [_num(lo[2]), _num(hi[2])],
             "notes": notes}
 
@@ -303,7 +311,8 @@ def _las(path: str) -> dict[str, Any]:
     if crs is not None:
         code = _epsg(crs, notes)
     fmt = f"{'LAZ' if path.lower().endswith('.laz') else 'LAS'} {version}, point format {pf}"
-    return {"format": fmt, "crs": code, "count": count,
+    return {"format": fmt, "crs": code, "count": count, "points": int(count),
+            "bounds": [_num(lo[0]), _num(lo[1]), _num(hi[0]), _num(hi[1])],
             "extent": [_num(lo[0]), _num(hi[0]), _num(lo[1]), _num(hi[1])], "z_range": [_num(lo[2]), _num(hi[2])],
             "notes": notes}
 

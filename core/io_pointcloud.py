@@ -61,6 +61,8 @@ def read_ply(path: str | os.PathLike[str]) -> NDArray[np.float64]:
             raise InputError(path, "PLY has no vertex element")
         vi = names.index("vertex")
         _, count, props, has_list = elements[vi]
+        if count == 0:
+            raise InputError(path, "PLY has no vertices (element vertex 0): nothing to read")
         pnames = [p[0] for p in props]
         if not all(a in pnames for a in "xyz"):
             raise InputError(path, "PLY vertices have no x, y, z properties")

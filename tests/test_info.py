@@ -55,7 +55,7 @@ def _block():
 def test_real_geotiff_dsm(run_cli):
     r, out = info(run_cli, os.path.join(DATA, "geotiff", "DEM_BS28_2016_1000_1141.tif"))
     assert r["kind"] == "dsm" and r["format"] == "GeoTIFF" and r["crs"] == 2193
-    assert (r["width"], r["height"]) == (63, 244) and r["cell"] == [1.0, 1.0]
+    assert (r["width"], r["height"]) == (63, 244) and r["cell"] == 1.0 and r["valid_cells"] <= r["cells"] == 63 * 244
     assert r["nodata"] == -9999.0 and 0.0 < r["valid_share"] < 1.0
     x0, x1, y0, y1 = r["extent"]
     assert x1 - x0 == pytest.approx(63.0) and y1 - y0 == pytest.approx(244.0)
@@ -101,9 +101,10 @@ def test_colmap_folder_and_centres(run_cli, tmp_path):
     assert models["PINHOLE"]["width"] == 640 and models["PINHOLE"]["params"] == [500, 500, 320, 240]
     assert r["origin"] == [512345.25, 6601234.5, 12.0]
     want = b.centres + b.origin
-    got = np.array([[c["x"], c["y"], c["z"]] for c in r["centres"]])
+    got = np.array(list(r["centres"].values()))
     np.testing.assert_allclose(got, want, atol=1e-6)
-    assert [c["name"] for c in r["centres"]] == b.names
+    assert list(r["centres"]) == b.names
+    assert r["frame"]["origin"] == r["origin"] and r["images"] == len(b.images)
     assert r["extent"] == pytest.approx([want[:, 0].min(), want[:, 0].max(), want[:, 1].min(), want[:, 1].max()])
     assert r["mean_height"] == pytest.approx(want[:, 2].mean())
     assert "IMG_0003.JPG" in out
@@ -129,7 +130,7 @@ def test_real_metashape_xml(run_cli, tmp_path):
     assert r["format"] == "Metashape camera XML" and r["crs"] == 32610
     assert r["cameras"] == 1 and r["images"] == 1
     assert r["camera_models"][0]["width"] == 5280 and r["camera_models"][0]["height"] == 3956
-    assert r["mean_height"] == pytest.approx(r["centres"][0]["z"])
+    assert r["mean_height"] == pytest.approx(next(iter(r["centres"].values()))[2])
     assert any("no <reference>" in n for n in r["notes"])
 
 
@@ -160,6 +161,7 @@ def test_written_checkpoints(run_cli, tmp_path):
     r, out = info(run_cli, str(path))
     assert r["kind"] == "checkpoints" and r["count"] == 2 and r["crs"] is None
     assert r["extent"] == [101.0, 104.0, 202.0, 206.0] and r["z_range"] == [-3.0, -1.0]
+    assert [p[0] for p in r["points"]] == r["ids"] and r["points"][0][1:] == pytest.approx(r["points"][0][1:])
     assert "2 point(s)" in out
 
 
@@ -181,6 +183,7 @@ def test_ply_and_xyz_points(run_cli, tmp_path):
         r, _ = info(run_cli, str(tmp_path / name))
         assert r["kind"] == "points" and r["format"] == fmt and r["count"] == 3
         assert r["extent"] == [1.0, 5.0, -2.0, 2.0] and r["z_range"] == [-1.5, 3.0]
+        assert r["points"] == 3 and r["bounds"] == [1.0, -2.0, 5.0, 2.0]
 
 
 def test_las_header(run_cli, tmp_path):
@@ -242,3 +245,16 @@ def test_errors(run_cli, tmp_path):
     with pytest.raises(SystemExit) as stop:                  # argparse refuses an unknown --as
         run_cli("info", str(tmp_path / "cp.csv"), "--as", "nonsense")
     assert stop.value.code == 2
+
+
+def test_empty_inputs_are_one_line_each(run_cli, tmp_path):
+    """A 0-vertex PLY and an empty CSV: one line naming the file, exit 2, never a traceback."""
+    ply = tmp_path / "empty.ply"
+    ply.write_text("ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+                   "property float z\nend_header\n")
+    csv = tmp_path / "empty.csv"
+    csv.write_text("")
+    for path, words in ((ply, "no vertices"), (csv, "no check points")):
+        code, _, err = run_cli("info", str(path))
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert code == 2 and len(lines) == 1 and str(path) in lines[0] and words in lines[0], err
