@@ -40,14 +40,25 @@ def current_block(settings) -> Block | None:
 
 
 def load_block(settings) -> Block:
-    """Read the block the settings name (photos attached and checked)."""
+    """Read the block the settings name (photos attached and checked). A georeferenced one (a Metashape XML in
+    geocentric coordinates, an OpenSfM / OpenDroneMap reconstruction) comes in the working CRS: the panel's
+    *CRS*, else the imported DSM's (as the CLI takes --crs, else the --dsm GeoTIFF's)."""
     from ..core.loaders import load_cameras
 
     cams, photos = abspath(settings.cameras_path), abspath(settings.photos_dir)
-    block = load_cameras(cams, photos or None)
+    crs = settings.working_crs.strip() or None
+    block = load_cameras(cams, photos or None, crs=crs, dsm_crs=dsm_crs_of(settings))
     _CACHE["block"] = block
-    _CACHE["block_key"] = (cams, photos)
+    _CACHE["block_key"] = (cams, photos, crs)
     return block
+
+
+def dsm_crs_of(settings) -> str | None:
+    """The imported DSM's CRS (None without a DSM, or one that names none)."""
+    obj = settings.dsm_object
+    if obj is None or obj.name not in bpy.data.objects or not settings.dsm_crs:
+        return None
+    return settings.dsm_crs
 
 
 def block_origin(settings) -> np.ndarray:
@@ -116,16 +127,61 @@ def block_summary(settings, block: Block) -> None:
     settings.gsd = block.mean_gsd(settings.water_level)
     settings.origin = tuple(float(v) for v in block.origin)
     settings.crs = block.crs or ""
+    settings.block_notes = json.dumps(list(block.notes))
+
+
+def _wrapped(text: str, width: int = 72) -> list[str]:
+    """A long line cut at spaces for the panel's labels (they do not wrap)."""
+    import textwrap
+
+    return textwrap.wrap(text, width, break_long_words=True) or [""]
+
+
+def block_lines(settings) -> list[str]:
+    """The Block panel's summary: counts, the block's CRS, the scene's frame (CRS and origin), the reader's notes."""
+    if not settings.image_count:
+        return []
+    o = settings.origin
+    lines = [f"{settings.image_count} photos, {settings.camera_count} camera(s), GSD {settings.gsd:.3f} m",
+             *_wrapped(f"CRS {settings.crs or 'none (local coordinates)'}"),
+             *_wrapped(f"frame: scene = {settings.crs or 'the block'} minus origin {o[0]:.3f}, {o[1]:.3f}, "
+                       f"{o[2]:.3f}")]
+    for note in json.loads(settings.block_notes or "[]"):
+        lines.extend(_wrapped(f"note: {note}"))
+    return lines
+
+
+def dsm_lines(settings) -> list[str]:
+    """The DSM panel's summary: the mesh, the DSM's CRS (against the block's), the reader's notes."""
+    obj = settings.dsm_object
+    if obj is None or obj.name not in bpy.data.objects:
+        return []
+    lines = [f"{obj.name}: {len(obj.data.vertices)} vertices", *_wrapped(f"CRS {settings.dsm_crs or 'none'}")]
+    if settings.dsm_crs and settings.crs and settings.dsm_crs != settings.crs:
+        lines.extend(_wrapped(f"note: the block's CRS is {settings.crs}"))
+    for note in json.loads(settings.dsm_notes or "[]"):
+        lines.extend(_wrapped(f"note: {note}"))
+    return lines
 
 
 # ------------------------------------------------------------------------------------------ rasters
-def load_raster(path: str, origin: np.ndarray) -> Raster:
+def load_raster(path: str, origin: np.ndarray, band: int | None = None) -> Raster:
     from ..core.loaders import load_dsm
 
-    key = f"raster:{path}:{os.path.getmtime(path) if os.path.exists(path) else 0}:{tuple(origin)}"
+    key = f"raster:{path}:{os.path.getmtime(path) if os.path.exists(path) else 0}:{tuple(origin)}:{band}"
     if key not in _CACHE:
-        _CACHE[key] = load_dsm(path, origin=origin)
+        _CACHE[key] = load_dsm(path, origin=origin, band=band)
     return _CACHE[key]
+
+
+def dsm_band(settings, path: str) -> int | None:
+    """The panel's band for a GeoTIFF (None: the reader's default, band 1)."""
+    return int(settings.dsm_band) if path.lower().endswith((".tif", ".tiff")) or settings.dsm_band != 1 else None
+
+
+def raster_summary(settings, raster: Raster) -> None:
+    settings.dsm_crs = raster.crs or ""
+    settings.dsm_notes = json.dumps(list(raster.notes))
 
 
 def raster_to_mesh(raster: Raster, name: str, collection: bpy.types.Collection, max_vertices: int,
@@ -603,3 +659,206 @@ def recolour_pose_changes(scene: bpy.types.Scene) -> None:
         obj.parent.color = tuple(colour)
         obj.scale = (0.4 + 0.6 * value / hi,) * 3
         set_colours(obj.data, np.tile(colour, (len(obj.data.vertices), 1)))
+
+
+# ------------------------------------------------------------------------------------------ shoreline fit
+SHORE_RESIDUALS = "Bathywarp Shoreline Residuals"
+WATER_SURFACE = "Bathywarp Water Surface"
+RESIDUAL_ATTRIBUTE = "bathywarp_residual_m"
+SHORE_HELP = "select a curve drawn on the shoreline, or shoreline vertices of a mesh (edit mode)"
+
+
+def shoreline_of(obj: bpy.types.Object | None, measured: bool):
+    """The shoreline points of a curve (its control points, every spline) or of a mesh's selected vertices, in
+    the scene's frame (the block's: its origin already subtracted), as :class:`core.waterfit.ShorePoints` (with
+    the points' Z as measured water levels when ``measured``); with the points' XYZ and the line's edges."""
+    from ..core.errors import BathywarpError
+    from ..core.waterfit import ShorePoints
+
+    if obj is None or obj.type not in ("CURVE", "MESH"):
+        raise BathywarpError(f"Fit From Shoreline: {SHORE_HELP}"
+                             + (f" ({obj.name!r} is a {obj.type.lower()})" if obj is not None else ""))
+    if obj.mode == "EDIT":
+        obj.update_from_editmode()
+    parts, edges, n = [], [], 0
+    if obj.type == "CURVE":
+        for spline in obj.data.splines:
+            pts = spline.bezier_points if spline.type == "BEZIER" else spline.points
+            k = len(pts)
+            if not k:
+                continue
+            co = np.empty(k * (3 if spline.type == "BEZIER" else 4), dtype=np.float32)
+            pts.foreach_get("co", co)
+            parts.append(co.reshape(k, -1)[:, :3])
+            edges.extend((n + i, n + i + 1) for i in range(k - 1))
+            if spline.use_cyclic_u and k > 2:
+                edges.append((n + k - 1, n))
+            n += k
+        local = np.concatenate(parts).astype(np.float64) if parts else np.zeros((0, 3))
+    else:
+        mesh = obj.data
+        sel = np.zeros(len(mesh.vertices), dtype=bool)
+        mesh.vertices.foreach_get("select", sel)
+        if not sel.any():
+            raise BathywarpError(f"Fit From Shoreline: no vertex of {obj.name!r} is selected; {SHORE_HELP}")
+        local = vertex_heights(obj)[sel]
+        index = np.full(len(mesh.vertices), -1)
+        index[sel] = np.arange(int(sel.sum()))
+        ev = np.empty(len(mesh.edges) * 2, dtype=np.int64)
+        mesh.edges.foreach_get("vertices", ev)
+        ev = index[ev.reshape(-1, 2)]
+        edges = [tuple(e) for e in ev[(ev >= 0).all(axis=1)].tolist()]
+    m = np.asarray(obj.matrix_world)
+    xyz = local @ m[:3, :3].T + m[:3, 3]
+    ids = [f"point {k + 1}" for k in range(len(xyz))]
+    shore = ShorePoints(ids, xyz[:, :2].copy(), xyz[:, 2].copy() if measured else None, source=obj.name)
+    return shore, xyz, edges
+
+
+def water_fit_model(fit, shore, z: np.ndarray, origin: np.ndarray, dsm: str | None) -> dict:
+    """The fit as ``bathywarp water-level --out`` writes it (its numbers in the block's frame, ``origin`` the
+    block's: :func:`core.surface.water_surface_from` reads it), with the points and their residuals."""
+    s = fit.summary()
+    model = {k: s[k] for k in ("model", "level", "level_sigma_m", "plane", "plane_sigma", "slope", "slope_sigma",
+                               "downhill_azimuth_deg", "rmse_m", "sigma0_m", "threshold_m", "inlier_count",
+                               "centroid", "notes")}
+    model.update(origin=[float(v) for v in origin], shoreline=shore.source, dsm=dsm,
+                 heights_from="measured" if shore.measured else "dsm")
+    model["points"] = [{"id": pid, "x": float(x), "y": float(y), "z": float(h), "residual_m": r, "inlier": ok}
+                       for pid, (x, y), h, r, ok in zip(shore.ids, shore.xy, z, s["residuals_m"], s["inliers"])]
+    if fit.tin is not None:
+        model["triangles"] = fit.tin.triangles.tolist()
+        model["tin_points"] = np.column_stack([fit.tin.xy, fit.tin.z]).tolist()
+    return json.loads(json.dumps(model))
+
+
+def water_fit_lines(model: dict) -> list[str]:
+    """The fit's summary, a line each (the panel and the operator's report)."""
+    fmt = lambda v, spec: "n/a" if v is None else format(v, spec)  # noqa: E731
+    n = len(model["points"])
+    src = "measured heights" if model["heights_from"] == "measured" else "heights from the DSM"
+    what = {"horizontal": "level", "tilted": "mean level", "tin": "mean level of the TIN's points"}[model["model"]]
+    lines = [f"{model['model']} fit of {n} points on {model['shoreline']} ({src})",
+             f"{what} {model['level']:.4f} m ± {fmt(model['level_sigma_m'], '.4f')} m"]
+    if model["model"] == "tilted":
+        pct = None if model["slope_sigma"] is None else 100 * model["slope_sigma"]
+        lines.append(f"slope {100 * model['slope']:.4f} % ± {fmt(pct, '.4f')} %"
+                     + (f", falling towards {model['downhill_azimuth_deg']:.1f} deg"
+                        if model["downhill_azimuth_deg"] is not None else ""))
+    thr = "none sought" if model["threshold_m"] is None else f"threshold {model['threshold_m']:.4f} m"
+    lines.append(f"RMSE {fmt(model['rmse_m'], '.4f')} m, sigma {fmt(model['sigma0_m'], '.4f')} m, "
+                 f"{model['inlier_count']} inliers of {n} ({thr})")
+    for note in model["notes"]:
+        lines.extend(_wrapped(f"note: {note}"))
+    return lines
+
+
+def _remove_object(name: str) -> None:
+    obj = bpy.data.objects.get(name)
+    if obj is not None:
+        mesh = obj.data
+        bpy.data.objects.remove(obj)
+        if mesh is not None and mesh.users == 0:
+            bpy.data.meshes.remove(mesh)
+
+
+def residuals_to_object(scene: bpy.types.Scene, xyz: np.ndarray, edges: list, residuals: np.ndarray) -> \
+        bpy.types.Object:
+    """:data:`SHORE_RESIDUALS`: a marker (octahedron) at each shoreline point and a ribbon standing on the line,
+    coloured by the residual (measured minus fitted) from blue (below the surface) through white to red (above);
+    the residual is also the float attribute :data:`RESIDUAL_ATTRIBUTE`. Replaces the previous one."""
+    _remove_object(SHORE_RESIDUALS)
+    n = len(xyz)
+    diag = float(np.hypot(*np.ptp(xyz[:, :2], axis=0))) if n > 1 else 1.0
+    r = max(0.01 * diag, 1e-3)
+    octa = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64) * r
+    verts = (xyz[:, None, :] + octa[None]).reshape(-1, 3)
+    tri = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    faces = (np.arange(n)[:, None, None] * 6 + tri[None]).reshape(-1, 3).tolist()
+    owner = np.repeat(np.arange(n), 6)
+    if edges:                      # the ribbon: a vertical quad over each segment of the line
+        e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        base = len(verts)
+        low, high = xyz.copy(), xyz + [0.0, 0.0, r]
+        verts = np.vstack([verts, low, high])
+        owner = np.concatenate([owner, np.arange(n), np.arange(n)])
+        faces += [[base + a, base + b, base + n + b, base + n + a] for a, b in e.tolist()]
+    mesh = bpy.data.meshes.new(SHORE_RESIDUALS)
+    mesh.from_pydata(verts.tolist(), [], faces)
+    res = np.asarray(residuals, dtype=np.float64)
+    lim = max(float(np.nanmax(np.abs(res))) if n else 0.0, 1e-3)
+    set_colours(mesh, colour_map(res[owner], -lim, lim, diverging=True))
+    attr = mesh.attributes.new(RESIDUAL_ATTRIBUTE, "FLOAT", "POINT")
+    attr.data.foreach_set("value", res[owner].astype(np.float32))
+    mesh.update()
+    obj = bpy.data.objects.new(SHORE_RESIDUALS, mesh)
+    obj["bathywarp_residual_range_m"] = lim
+    scene.collection.objects.link(obj)
+    _colour_material(obj)
+    show_colours_in_viewports()
+    return obj
+
+
+def _water_material() -> bpy.types.Material:
+    mat = bpy.data.materials.get("Bathywarp water")
+    if mat is None:
+        mat = bpy.data.materials.new("Bathywarp water")
+        mat.diffuse_color = (0.1, 0.35, 0.85, 0.35)
+        if hasattr(mat, "surface_render_method"):
+            mat.surface_render_method = "BLENDED"
+    return mat
+
+
+def tin_to_object(scene: bpy.types.Scene, tin) -> bpy.types.Object:
+    """:data:`WATER_SURFACE`: the fitted TIN's triangles as a mesh (replaces the previous one)."""
+    _remove_object(WATER_SURFACE)
+    mesh = bpy.data.meshes.new(WATER_SURFACE)
+    mesh.from_pydata(np.column_stack([tin.xy, tin.z]).tolist(), [], tin.triangles.tolist())
+    mesh.update()
+    obj = bpy.data.objects.new(WATER_SURFACE, mesh)
+    obj.data.materials.append(_water_material())
+    scene.collection.objects.link(obj)
+    return obj
+
+
+def remove_water_surface() -> None:
+    _remove_object(WATER_SURFACE)
+
+
+def orient_water_plane(scene: bpy.types.Scene, plane: np.ndarray | None, centre: np.ndarray | None,
+                       level: float) -> None:
+    """The water plane through the fitted surface: for a tilted fit (``plane`` [a, b, c] of z = a·x + b·y + c) its
+    normal is (−a, −b, 1) and its origin moves to the fit's ``centre`` at the fitted ``level`` there (its Z stays
+    the level the core gets); otherwise it is made horizontal again at ``level``. The mesh keeps its place in XY."""
+    import mathutils
+
+    s = scene.bathywarp
+    obj = s.water_object
+    if obj is None or obj.name not in bpy.data.objects:
+        return
+    m = np.asarray(obj.matrix_world)
+    rot = np.asarray(obj.matrix_world.to_3x3().normalized())
+    tilted = plane is not None
+    if not tilted and np.allclose(rot, np.eye(3), atol=1e-12):
+        obj.location.z = level
+        return
+    if obj.type == "MESH":
+        local = vertex_heights(obj)
+        world = local @ m[:3, :3].T + m[:3, 3]
+        cx, cy = (float(centre[0]), float(centre[1])) if tilted else (float(m[0, 3]), float(m[1, 3]))
+        new = np.column_stack([world[:, 0] - cx, world[:, 1] - cy, local[:, 2]])
+        obj.data.vertices.foreach_set("co", new.astype(np.float32).ravel())
+        obj.data.update()
+    else:
+        cx, cy = float(m[0, 3]), float(m[1, 3])
+    if tilted:
+        n = np.array([-plane[0], -plane[1], 1.0])
+        q = mathutils.Vector((0.0, 0.0, 1.0)).rotation_difference(mathutils.Vector(n / np.linalg.norm(n)))
+        r3 = q.to_matrix()
+    else:
+        r3 = mathutils.Matrix.Identity(3)
+    _GUARD["water"] = True          # the level is set by the caller; the plane's move must not echo into it
+    try:
+        obj.matrix_world = mathutils.Matrix.Translation((cx, cy, level)) @ r3.to_4x4()
+    finally:
+        _GUARD["water"] = False

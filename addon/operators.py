@@ -7,6 +7,7 @@ orientations) run their work as a job (:mod:`.jobs`).
 """
 
 import hashlib
+import json
 import os
 
 import bpy
@@ -23,26 +24,32 @@ _fail = fail
 
 
 class BATHYWARP_OT_import_cameras(bpy.types.Operator):
-    """Import the cameras (COLMAP model or Metashape XML) and photos as camera objects"""
+    """Import the cameras (COLMAP model, Metashape XML, OpenDroneMap project / OpenSfM reconstruction.json) and
+    photos as camera objects; a georeferenced block comes in the working CRS (the panel's CRS, else the DSM's)"""
 
     bl_idname = "bathywarp.import_cameras"
     bl_label = "Import Cameras"
     bl_options = {"REGISTER", "UNDO"}
 
-    cameras: StringProperty(name="Cameras", description="COLMAP model folder or Metashape XML (default: the panel's)")
+    cameras: StringProperty(name="Cameras", description="COLMAP model folder, Metashape XML, OpenDroneMap project "
+                            "folder or OpenSfM reconstruction.json (default: the panel's)")
     photos: StringProperty(name="Photos", description="Photos folder (default: the panel's)")
+    crs: StringProperty(name="CRS", description="Working CRS for a georeferenced block (default: the panel's)")
 
     @guarded
     def execute(self, context):
         s = context.scene.bathywarp
-        if self.cameras:
-            s.cameras_path = self.cameras
-        if self.photos:
-            s.photos_dir = self.photos
+        _use(s, cameras_path=self.cameras, photos_dir=self.photos, working_crs=self.crs)
         if not s.cameras_path:
-            self.report({"ERROR"}, "choose the cameras: a COLMAP model folder or a Metashape camera XML")
+            self.report({"ERROR"}, "choose the cameras: a COLMAP model folder, a Metashape camera XML or an "
+                        "OpenDroneMap project / OpenSfM reconstruction.json")
             return {"CANCELLED"}
         _block_into_scene(self, context, convert.load_block(s))
+        dsm = s.dsm_object
+        if dsm is not None and dsm.name in bpy.data.objects and s.dsm_path \
+                and list(dsm.get("bathywarp_origin", [0.0, 0.0, 0.0])) != list(s.origin):
+            # the DSM imported before the cameras: again, in the block's frame (its origin subtracted)
+            _dsm_into_scene(self, context, convert.abspath(s.dsm_path), s.max_vertices)
         return {"FINISHED"}
 
 
@@ -92,40 +99,48 @@ class BATHYWARP_OT_import_dsm(bpy.types.Operator):
 
     filepath: StringProperty(name="DSM", subtype="FILE_PATH")
     max_vertices: IntProperty(name="Max vertices", default=0, min=0, description="0: the panel's setting")
+    band: IntProperty(name="Band", default=0, min=0, description="GeoTIFF band, 1-based (0: the panel's)")
 
     @guarded
     def execute(self, context):
         s = context.scene.bathywarp
         if self.filepath:
             s.dsm_path = self.filepath
+        if self.band:
+            s.dsm_band = self.band
         path = convert.abspath(s.dsm_path)
-        try:
-            if not path:
-                raise BathywarpError("choose a DSM file first")
-            raster = convert.load_raster(path, convert.block_origin(s))
-        except BathywarpError as exc:
-            return _fail(self, exc)
-        block = convert.current_block(s)
-        if block is not None:
-            from ..core.pipeline import check_overlap
-
-            try:
-                check_overlap(raster, block, path)
-            except BathywarpError as exc:
-                return _fail(self, exc)
-        if s.dsm_object is not None and s.dsm_object.name in bpy.data.objects:
-            old = s.dsm_object
-            mesh = old.data
-            bpy.data.objects.remove(old)
-            if mesh.users == 0:
-                bpy.data.meshes.remove(mesh)
-        obj = convert.raster_to_mesh(raster, "DSM", context.scene.collection, self.max_vertices or s.max_vertices, path)
-        s.dsm_object = obj
-        convert.colour_object(obj, "height", convert.water_level_of(context.scene))
-        convert.show_colours_in_viewports()
-        self.report({"INFO"}, f"DSM {raster.shape[1]}x{raster.shape[0]} cells of {raster.cell:.3f} m, "
-                    f"{len(obj.data.vertices)} vertices")
+        if not path:
+            raise BathywarpError("choose a DSM file first")
+        _dsm_into_scene(self, context, path, self.max_vertices or s.max_vertices)
         return {"FINISHED"}
+
+
+def _dsm_into_scene(op, context, path: str, max_vertices: int) -> None:
+    """The DSM as a grid mesh in the block's frame (the old mesh replaced), its CRS and notes into the panel."""
+    s = context.scene.bathywarp
+    origin = convert.block_origin(s)
+    raster = convert.load_raster(path, origin, convert.dsm_band(s, path))
+    block = convert.current_block(s)
+    if block is not None:
+        from ..core.pipeline import check_overlap
+
+        check_overlap(raster, block, path)
+    if s.dsm_object is not None and s.dsm_object.name in bpy.data.objects:
+        old = s.dsm_object
+        mesh = old.data
+        bpy.data.objects.remove(old)
+        if mesh.users == 0:
+            bpy.data.meshes.remove(mesh)
+    obj = convert.raster_to_mesh(raster, "DSM", context.scene.collection, max_vertices, path)
+    obj["bathywarp_origin"] = origin.tolist()
+    s.dsm_object = obj
+    convert.raster_summary(s, raster)
+    convert.colour_object(obj, "height", convert.water_level_of(context.scene))
+    convert.show_colours_in_viewports()
+    for note in raster.notes:
+        op.report({"WARNING"}, note)
+    op.report({"INFO"}, f"DSM {raster.shape[1]}x{raster.shape[0]} cells of {raster.cell:.3f} m, "
+              f"{len(obj.data.vertices)} vertices")
 
 
 class BATHYWARP_OT_add_water_plane(bpy.types.Operator):
@@ -213,6 +228,78 @@ class BATHYWARP_OT_set_water_level(bpy.types.Operator):
             z = float(cps.xyz[cps.ids.index(self.point_id), 2])
         s.water_level = z
         self.report({"INFO"}, f"water level {z:.3f}")
+        return {"FINISHED"}
+
+
+class BATHYWARP_OT_fit_shoreline(bpy.types.Operator):
+    """Fit the water surface (horizontal, tilted or TIN, robustly) to the shoreline: a selected curve drawn on it
+    or selected mesh vertices (edit mode); heights from the DSM's land side, or the points' Z as measured levels"""
+
+    bl_idname = "bathywarp.fit_shoreline"
+    bl_label = "Fit From Shoreline"
+    bl_options = {"REGISTER", "UNDO"}
+
+    model: EnumProperty(name="Model", default="PANEL", items=[
+        ("PANEL", "Panel's", "The Water panel's model"), ("horizontal", "Horizontal", "z = c"),
+        ("tilted", "Tilted", "z = a*x + b*y + c"), ("tin", "TIN", "Delaunay triangles of the points")])
+    heights: EnumProperty(name="Heights", default="PANEL", items=[
+        ("PANEL", "Panel's", "The Water panel's choice"),
+        ("DSM", "From the DSM", "Clicked points: heights from the imported DSM on the land side of the line"),
+        ("MEASURED", "Measured", "The points' Z are measured water levels (no DSM)")])
+    object_name: StringProperty(name="Object", description="Curve or mesh (default: the active object)")
+
+    @guarded
+    def execute(self, context):
+        from ..core.waterfit import fit_water_level, land_heights
+
+        s = context.scene.bathywarp
+        if self.model != "PANEL":
+            s.shore_model = self.model
+        if self.heights != "PANEL":
+            s.shore_measured = self.heights == "MEASURED"
+        obj = bpy.data.objects.get(self.object_name) if self.object_name else context.active_object
+        if self.object_name and obj is None:
+            raise BathywarpError(f"Fit From Shoreline: no object {self.object_name!r}")
+        shore, xyz, edges = convert.shoreline_of(obj, s.shore_measured)
+        if len(shore) < 3:
+            raise BathywarpError(f"Fit From Shoreline: {len(shore)} shoreline point(s) on {obj.name!r}; at least 3 "
+                                 "are needed (draw or select more)")
+        origin = convert.block_origin(s)
+        dsm_path = None
+        if shore.measured:
+            z = shore.z
+        else:
+            dsm_path = convert.abspath(s.dsm_path)
+            if not dsm_path:
+                raise BathywarpError(f"Fit From Shoreline: the points of {obj.name!r} are clicked on the shore: "
+                                     "import a DSM to read their heights on the land side, or tick 'Measured "
+                                     "heights' when their Z are measured water levels")
+            dsm = convert.load_raster(dsm_path, origin, convert.dsm_band(s, dsm_path))
+            z = land_heights(dsm, shore).z
+        fit = fit_water_level(shore.xy, z, s.shore_model)
+        model = convert.water_fit_model(fit, shore, z, origin, dsm_path)
+        # the fit stands: into the scene
+        convert.residuals_to_object(context.scene, np.column_stack([shore.xy, z]), edges, fit.residuals)
+        if fit.tin is not None:
+            convert.tin_to_object(context.scene, fit.tin)
+        else:
+            convert.remove_water_surface()
+        if fit.plane is not None and (s.water_object is None or s.water_object.name not in bpy.data.objects):
+            has_dsm = s.dsm_object is not None and s.dsm_object.name in bpy.data.objects
+            if has_dsm or convert.current_block(s) is not None:
+                extent = _scene_extent(context.scene)
+            else:                      # measured points alone: the plane over them
+                lo, hi = shore.xy.min(axis=0), shore.xy.max(axis=0)
+                pad = 0.1 * float(np.max(hi - lo)) + 1.0
+                extent = (lo[0] - pad, hi[0] + pad, lo[1] - pad, hi[1] + pad)
+            convert.ensure_water_plane(context.scene, extent)
+        s.water_level = fit.level
+        convert.orient_water_plane(context.scene, fit.plane, fit.centroid, fit.level)
+        s.water_fit = json.dumps(model)
+        lines = convert.water_fit_lines(model)
+        for note in fit.notes:
+            self.report({"WARNING"}, note)
+        self.report({"INFO"}, "; ".join(line for line in lines if not line.startswith("note: ")))
         return {"FINISHED"}
 
 
@@ -697,7 +784,7 @@ class BATHYWARP_OT_accuracy_report(bpy.types.Operator):
 
 
 CLASSES = (BATHYWARP_OT_import_cameras, BATHYWARP_OT_import_dsm, BATHYWARP_OT_add_water_plane,
-           BATHYWARP_OT_set_water_level, BATHYWARP_OT_run_correction, BATHYWARP_OT_cancel_correction,
+           BATHYWARP_OT_set_water_level, BATHYWARP_OT_fit_shoreline, BATHYWARP_OT_run_correction, BATHYWARP_OT_cancel_correction,
            BATHYWARP_OT_orient_photos, BATHYWARP_OT_refine_orientation,
            BATHYWARP_OT_load_run, BATHYWARP_OT_show_iteration, BATHYWARP_OT_cross_section, BATHYWARP_OT_export,
            BATHYWARP_OT_import_checkpoints, BATHYWARP_OT_calibrate_cf, BATHYWARP_OT_apply_cf,

@@ -18,13 +18,15 @@ class BATHYWARP_PT_block(_Panel, bpy.types.Panel):
         col = self.layout.column()
         col.prop(s, "cameras_path")
         col.prop(s, "photos_dir")
+        col.prop(s, "working_crs")
         col.operator("bathywarp.import_cameras", icon="OUTLINER_OB_CAMERA")
-        if s.image_count:
+        from .convert import block_lines
+
+        lines = block_lines(s)
+        if lines:
             box = col.box()
-            box.label(text=f"{s.image_count} photos, {s.camera_count} camera(s), GSD {s.gsd:.3f} m")
-            box.label(text=f"origin {s.origin[0]:.2f}, {s.origin[1]:.2f}, {s.origin[2]:.2f}")
-            if s.crs:
-                box.label(text=f"CRS {s.crs[:40]}")
+            for line in lines:
+                box.label(text=line)
         _draw_orientation(col, s)
 
 
@@ -84,10 +86,17 @@ class BATHYWARP_PT_dsm(_Panel, bpy.types.Panel):
         s = context.scene.bathywarp
         col = self.layout.column()
         col.prop(s, "dsm_path")
-        col.prop(s, "max_vertices")
+        row = col.row(align=True)
+        row.prop(s, "max_vertices")
+        row.prop(s, "dsm_band")
         col.operator("bathywarp.import_dsm", icon="MESH_GRID")
-        if s.dsm_object is not None:
-            col.label(text=f"{s.dsm_object.name}: {len(s.dsm_object.data.vertices)} vertices")
+        from .convert import dsm_lines
+
+        lines = dsm_lines(s)
+        if lines:
+            box = col.box()
+            for line in lines:
+                box.label(text=line)
 
 
 class BATHYWARP_PT_water(_Panel, bpy.types.Panel):
@@ -111,6 +120,21 @@ class BATHYWARP_PT_water(_Panel, bpy.types.Panel):
             op.source = "CHECKPOINT"
             op.checkpoints = s.checkpoints_path
             op.point_id = s.water_point_id
+        col.separator()
+        col.label(text="Shoreline: a curve drawn on it, or selected vertices")
+        row = col.row(align=True)
+        row.prop(s, "shore_model", text="")
+        row.prop(s, "shore_measured")
+        col.operator("bathywarp.fit_shoreline", icon="MOD_OCEAN")
+        if s.water_fit:
+            import json
+
+            from .convert import SHORE_RESIDUALS, water_fit_lines
+
+            box = col.box()
+            for line in water_fit_lines(json.loads(s.water_fit)):
+                box.label(text=line)
+            box.label(text=f"residuals: {SHORE_RESIDUALS!r} (blue below, red above)")
         col.separator()
         col.prop(s, "ior_source", expand=True)
         if s.ior_source == "VALUE":

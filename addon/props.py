@@ -75,7 +75,12 @@ class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
     gsd: FloatProperty(name="GSD", unit="LENGTH", precision=4)
     origin: bpy.props.FloatVectorProperty(name="Origin", size=3, precision=3,
                                           description="Offset subtracted from the block's coordinates on import")
-    crs: StringProperty(name="CRS")
+    crs: StringProperty(name="Block CRS", description="The imported block's CRS (its coordinates minus the origin "
+                        "are the scene's)")
+    working_crs: StringProperty(name="CRS", description="Working CRS for georeferenced inputs (a Metashape XML in "
+                                "geocentric coordinates, an OpenDroneMap / OpenSfM reconstruction): EPSG code, WKT or "
+                                "PROJ string; empty: the imported DSM's, else the chunk's when projected, else UTM")
+    block_notes: StringProperty(name="Block notes", description="What the cameras' reader noticed, as JSON")
     # Orientation (Block panel): Orient Photos (SfM) and Refine Orientation Through Water; the command line's defaults
     positions_path: StringProperty(name="Positions", subtype="FILE_PATH", **PATH,
                                    description="Camera positions, CSV name,x,y,z[,sigma]: names relative to the "
@@ -112,6 +117,9 @@ class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
     dsm_path: StringProperty(name="DSM", subtype="FILE_PATH", **PATH,
                              description="GeoTIFF, ESRI ASCII grid, PLY or XYZ")
     dsm_object: PointerProperty(name="DSM mesh", type=bpy.types.Object)
+    dsm_band: IntProperty(name="Band", default=1, min=1, max=65535, description="GeoTIFF band to read (1-based)")
+    dsm_crs: StringProperty(name="DSM CRS", description="The imported DSM's CRS")
+    dsm_notes: StringProperty(name="DSM notes", description="What the DSM's reader noticed, as JSON")
     max_vertices: IntProperty(name="Max vertices", default=2_000_000, min=1000,
                               description="Decimate larger rasters to about this many vertices")
     # Water
@@ -121,6 +129,15 @@ class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
                                description="Height of the water surface in the block's local frame")
     water_point_id: StringProperty(name="Check point", description="Id of a check point on the waterline "
                                    "(from the Accuracy section's check point file)")
+    shore_model: EnumProperty(name="Model", default="horizontal", items=[
+        ("horizontal", "Horizontal", "z = c: a lake, the sea"),
+        ("tilted", "Tilted", "z = a*x + b*y + c: a river reach (slope and direction)"),
+        ("tin", "TIN", "The Delaunay triangulation of the points: a surface that bends")])
+    shore_measured: BoolProperty(name="Measured heights", default=False,
+                                 description="The points' Z are measured water levels (e.g. RTK), no DSM; else the "
+                                 "heights come from the imported DSM on the land side of the line")
+    water_fit: StringProperty(name="Water surface fit", description="The last shoreline fit, as JSON (the model "
+                              "'bathywarp water-level --out' writes, in the block's frame)")
     ior_source: EnumProperty(name="Index from", update=_on_ior_source, items=[
         ("VALUE", "Value", "Type the refractive index"),
         ("WATER", "Salinity/temperature", "Quan & Fry (1995), Eq. 13 of Skarlatos & Agrafiotis (2018)"),
