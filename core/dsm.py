@@ -21,10 +21,11 @@ from numpy.typing import NDArray
 from .block import Block
 from .camera import backproject, ground_points
 from .errors import InputError, SettingsError
+from .glint import glint_mask, masked_share
 from .intersect import intersect_lines
 from .matcher import (MatchSettings, Pair, match_pair, rectify, rectifying_rotation,
                       select_pairs, triangulate_disparity)
-from .photos import check_photo_size, read_gray
+from .photos import check_photo_size, read_gray, read_photo, to_gray8
 from .progress import CancelCheck, Progress, check_cancel
 from .raster import Raster, group_median, grow_into
 from .stats import DsmStats
@@ -38,10 +39,12 @@ class DsmResult:
     points: int
     seconds: float
     notes: list[str] = field(default_factory=list)
+    glint_share: dict[str, float] = field(default_factory=dict)   # photo name: share masked as glint
 
     def stats(self) -> DsmStats:
         v = self.raster.valid
-        return DsmStats(self.pairs, self.points, int(v.size), int(v.sum()), round(self.seconds, 2), list(self.notes))
+        return DsmStats(self.pairs, self.points, int(v.size), int(v.sum()), round(self.seconds, 2), list(self.notes),
+                        dict(self.glint_share))
 
 
 def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float, float] = (1.0, 99.0)) -> tuple[float, float]:
@@ -193,7 +196,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
     for im in block.images:             # every photo checked (header only) before any matching
         check_photo_size(im.path, block.camera_of(im))
     n_threads = threads or min(4, os.cpu_count() or 1)
-    gray = _GreyPhotos(block, scale, keep=2 * n_threads + 4)
+    gray = _GreyPhotos(block, scale, keep=2 * n_threads + 4, mask_glint=settings.mask_glint)
 
     def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
         il, ir = block.images[pair.left], block.images[pair.right]
@@ -211,8 +214,12 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
     results = _in_order(one, [pairs[k] for k in order], n_threads, progress, cancelled)
     data, n_out, n_fill = _fuse(results, grid)
     notes = [f"{n_out} outlier cells dropped, {n_fill} hole cells filled"]
+    shares = {block.images[k].name: v for k, v in sorted(gray.glint_share.items())}
+    if settings.mask_glint and any(shares.values()):
+        notes.append(f"glint masked: {100 * max(shares.values()):.2f} % of a photo at most, "
+                     f"{100 * float(np.mean(list(shares.values()))):.2f} % on average")
     return DsmResult(grid.with_data(data), len(pairs), int(sum(r[2] for r in results)), time.perf_counter() - t0,
-                     notes)
+                     notes, shares if settings.mask_glint else {})
 
 
 def _search_heights(block: Block, z_range: tuple[float, float] | None, surface: Surface | None,
@@ -233,10 +240,11 @@ def _search_heights(block: Block, z_range: tuple[float, float] | None, surface: 
 class _GreyPhotos:
     """The block's photos in grey at the matching scale, a bounded number held at once (an LRU)."""
 
-    def __init__(self, block: Block, scale: float, keep: int) -> None:
-        self.block, self.scale, self.keep = block, scale, keep
+    def __init__(self, block: Block, scale: float, keep: int, mask_glint: bool = False) -> None:
+        self.block, self.scale, self.keep, self.mask_glint = block, scale, keep, mask_glint
         self.cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self.lock = threading.Lock()
+        self.glint_share: dict[int, float] = {}     # photo index: share of its pixels masked as glint
 
     def __call__(self, k: int) -> np.ndarray:
         with self.lock:
@@ -244,10 +252,22 @@ class _GreyPhotos:
                 self.cache.move_to_end(k)
                 return self.cache[k]
         im = self.block.images[k]
-        img = read_gray(im.path, self.block.camera_of(im))
+        glint = None
+        if self.mask_glint:
+            raw = read_photo(im.path, self.block.camera_of(im))
+            img, glint = to_gray8(raw), glint_mask(raw)
+            del raw
+        else:
+            img = read_gray(im.path, self.block.camera_of(im))
         if self.scale < 1.0:
             # Low-pass to the matching scale (the maps sample the full-size photo).
             img = cv2.GaussianBlur(img, (0, 0), 0.5 / self.scale)
+        if glint is not None and glint.any():
+            # Glint joins the black border: no content, so match_pair's masks keep it out of matching.
+            img = img.copy()
+            img[glint] = 0
+        if glint is not None:
+            self.glint_share[k] = masked_share(glint)
         with self.lock:
             self.cache[k] = img
             while len(self.cache) > self.keep:

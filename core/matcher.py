@@ -47,6 +47,7 @@ class MatchSettings:
     views_per_point: int = 3   # pairs wanted over each part of the ground
     max_side: int = 2000       # photos larger than this (pixels, longer side) are matched at a reduced scale
     min_region: int = 400     # matched regions smaller than this (pixels) are dropped
+    mask_glint: bool = True    # saturated highlights (sun glint, core.glint) take no part in matching
 
 
 def select_pairs(block: Block, z_ground: float, settings: MatchSettings = MatchSettings()) -> list[Pair]:

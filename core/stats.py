@@ -50,6 +50,7 @@ class DsmStats:
     valid_cells: int
     seconds: float
     notes: list[str] = field(default_factory=list)
+    glint_share: dict[str, float] = field(default_factory=dict)   # photo: share masked as sun glint (mask_glint)
 
 
 @dataclass
