@@ -31,7 +31,15 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
             true camera, COLMAP text, for sfm --calibration) and OUT/survey.json (water
             level, n, GSD, every setting). Rerunning the same command renders only
             missing photos. Needs bpy: run it with Blender
-            (blender --command bathywarp simulate ...) or with the bpy module."""),
+            (blender --command bathywarp simulate ...) or with the bpy module.
+
+            --renderer analytic writes the same block without Blender: the photos come
+            from the generator (sim/analytic.py: per pixel the camera ray, the core's
+            Snell at the water plane, the analytic terrain solved along the ray by Newton
+            steps, a value-noise texture from 2 to 128 GSD; grey, in chunks of rows,
+            --threads at a time), about 1 s per megapixel on one core. It is for speed and
+            scale (blocks of hundreds of 20 MP photos), not physics: Cycles stays the
+            accuracy oracle. --samples and waves do not apply."""),
         epilog=wrap("""
             examples:
               bathywarp simulate block --ior 1.34 --also-dry
@@ -72,6 +80,8 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--samples", type=int, default=16, metavar="N", help="Cycles samples per pixel (default 16)")
     g.add_argument("--jpeg", type=int, default=0, metavar="Q", help="write JPEG photos of quality Q instead of PNG")
     g.add_argument("--threads", type=int, default=0, metavar="N", help="render threads (default: all cores)")
+    g.add_argument("--renderer", choices=("cycles", "analytic"), default="cycles",
+                   help="cycles (Blender, real refraction, the default) or analytic (the bpy-free generator)")
     add_ior(p, default=1.34)
     p.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
     p.set_defaults(func=_run_simulate)
@@ -80,24 +90,14 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
 def _run_simulate(args: argparse.Namespace) -> dict:
     import importlib.util
 
-    from ..sim.scene import FlightPlan
-
+    if args.renderer == "analytic":
+        return _run_generator(args)
     if importlib.util.find_spec("bpy") is None:   # the renderer needs Blender; the rest of the CLI does not
         raise BathywarpError("simulate renders with Blender: run 'blender --command bathywarp simulate ...' "
                              "or install the bpy module (pip install bpy==5.0.1)")
     from ..sim import cycles
     from ..sim import simulate as sim
-    w, h = parse_format(args.format)
-    try:
-        dist = tuple(float(v) for v in args.distortion.split(","))
-    except ValueError:
-        dist = ()
-    if len(dist) != 4:
-        raise BathywarpError(f"--distortion {args.distortion!r} is not K1,K2,P1,P2")
-    plan = FlightPlan(height=args.height, overlap=args.overlap, sidelap=args.sidelap, strips=args.strips,
-                      photos_per_strip=args.photos_per_strip, focal_mm=args.focal_mm, sensor_mm=args.sensor_mm,
-                      width=w, height_px=h, water_level=args.water_level, attitude_sigma_deg=args.attitude_noise,
-                      seed=args.seed, distortion=dist, cross_strip=args.cross_strip)
+    plan = _plan_from(args)
     settings = cycles.RenderSettings(samples=args.samples, threads=args.threads, jpeg_quality=args.jpeg)
     from ..core.progress import ProgressBar
 
@@ -111,3 +111,39 @@ def _run_simulate(args: argparse.Namespace) -> dict:
     return res
 
 
+def _plan_from(args: argparse.Namespace):
+    """The flight plan the flags describe."""
+    from ..sim.scene import FlightPlan
+
+    w, h = parse_format(args.format)
+    try:
+        dist = tuple(float(v) for v in args.distortion.split(","))
+    except ValueError:
+        dist = ()
+    if len(dist) != 4:
+        raise BathywarpError(f"--distortion {args.distortion!r} is not K1,K2,P1,P2")
+    return FlightPlan(height=args.height, overlap=args.overlap, sidelap=args.sidelap, strips=args.strips,
+                      photos_per_strip=args.photos_per_strip, focal_mm=args.focal_mm, sensor_mm=args.sensor_mm,
+                      width=w, height_px=h, water_level=args.water_level, attitude_sigma_deg=args.attitude_noise,
+                      seed=args.seed, distortion=dist, cross_strip=args.cross_strip)
+
+
+def _run_generator(args: argparse.Namespace) -> dict:
+    """``simulate --renderer analytic``: the same block, photos from the bpy-free generator."""
+    import os
+
+    from ..core.progress import ProgressBar
+    from ..sim.analytic import generate
+
+    if getattr(args, "wave_amplitude", 0.0):
+        raise BathywarpError("the analytic renderer draws calm water: waves need --renderer cycles")
+    plan = _plan_from(args)
+    bar = None if args.json else ProgressBar("render")
+    res = generate(args.out, plan, ior_from(args), dry=args.dry, also_dry=args.also_dry,
+                   land_height=args.land_height, max_depth=args.max_depth, checkpoints=args.checkpoints,
+                   jpeg_quality=args.jpeg, threads=args.threads or os.cpu_count() or 1, progress=bar,
+                   position_noise=args.position_noise, shore_x=args.shore_x)
+    if not args.json:
+        print(f"{res['photos']} photos per folder ({', '.join(res['folders'])}) by the analytic generator, "
+              f"GSD {res['gsd']:.3f} m, water at {res['water_level']:g}, n = {res['ior']:.4f}; written to {args.out}")
+    return res

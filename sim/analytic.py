@@ -11,6 +11,7 @@ oracle. Needs no bpy.
 from __future__ import annotations
 
 import os
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -85,3 +86,409 @@ def render_block(block: Block, truth: Raster, folder: str, gsd: float, surface: 
                 raise OSError(f"OpenCV cannot write {tmp}")
         images.append(BlockImage(im.name, im.camera_id, im.pose, path, im.name))
     return block.with_images(images)
+
+
+# --- The fast generator: the analytic terrain hit by Newton steps, value-noise texture, chunked ---------------
+
+class ValueNoise:
+    """The generator's ground texture: octaves of value noise, each a periodic random tile sampled bilinearly.
+
+    Octave k has lattice spacing ``finest * 2**k`` GSD (2 GSD up to 128 GSD and more with the defaults: content
+    from the pixel scale to patches wider than a footprint's tenth), its own rotation and offset (from
+    ``seed``), equal weights; a constant contrast stretch, so a point's value never depends on what else is
+    rendered with it. ``values(x, y)`` are floats in [8, 247], the same for the same (x, y) to the last bit.
+    """
+
+    def __init__(self, gsd: float, seed: int = 0, finest: float = 2.0, octaves: int = 7, tile: int = 256,
+                 contrast: float = 2.5):
+        if not (gsd > 0 and finest > 0 and octaves >= 1 and tile >= 4 and tile & (tile - 1) == 0):
+            raise ValueError("value noise needs gsd > 0, finest > 0, octaves >= 1 and a power-of-two tile")
+        rng = np.random.default_rng(seed + 7000)
+        self.tile, self.contrast = tile, contrast
+        self.spacing = [finest * gsd * 2.0 ** k for k in range(octaves)]
+        self.angles = rng.uniform(0.0, np.pi, octaves)
+        self.offsets = rng.uniform(0.0, tile, (octaves, 2))
+        # Each tile padded by one row and column (its wrap), so a cell's four corners are i, i+1, i+P+1, i+P+2.
+        tiles = rng.uniform(0.0, 1.0, (octaves, tile, tile))
+        self.tiles = [np.pad(t, ((0, 1), (0, 1)), mode="wrap").ravel() for t in tiles]
+
+    def values(self, x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+        x = np.asarray(x, np.float64)
+        y = np.asarray(y, np.float64)
+        p, mask = self.tile, self.tile - 1
+        acc = np.zeros(x.shape)
+        for spacing, th, (ou, ov), flat in zip(self.spacing, self.angles, self.offsets, self.tiles):
+            c, s = np.cos(th) / spacing, np.sin(th) / spacing
+            u = x * c + y * s + ou
+            v = y * c - x * s + ov
+            fu, fv = np.floor(u), np.floor(v)
+            u -= fu
+            v -= fv
+            i = (fv.astype(np.int64) & mask) * (p + 1) + (fu.astype(np.int64) & mask)
+            a, b = flat[i], flat[i + 1]
+            top = a + u * (b - a)
+            a, b = flat[i + p + 1], flat[i + p + 2]
+            top += v * (a + u * (b - a) - top)
+            acc += top
+        acc *= 1.0 / len(self.tiles)
+        acc -= 0.5
+        acc *= 255.0 * self.contrast
+        acc += 127.5
+        return np.clip(acc, 8.0, 247.0, out=acc)      # never black: 0 is 'no data' to the matcher and the checks
+
+
+class TerrainHit:
+    """Where rays meet the analytic terrain (:class:`~.scene.Terrain`): Newton steps on
+    f(t) = z(t) − H(x(t), y(t)) from a start near the root, bisection for any ray Newton leaves.
+
+    The height is evaluated by the terrain's own formula (bumps farther than 10 sigma from the chunk
+    dropped: below 1e-21 of their amplitude); its gradient analytically.
+    """
+
+    def __init__(self, terrain, tol: float = 1e-7, iterations: int = 12):
+        self.terrain, self.tol, self.iterations = terrain, tol, iterations
+        t = terrain
+        spread = sum(abs(b[2]) for b in t.bumps) + abs(t.ripple[0])
+        self.z_range = (t.water_level - t.max_depth - spread - 1e-6, t.water_level + t.land_height + spread + 1e-6)
+
+    def bumps_near(self, x: NDArray, y: NDArray) -> list[tuple[float, float, float, float]]:
+        if x.size == 0:
+            return []
+        xmin, xmax, ymin, ymax = np.nanmin(x), np.nanmax(x), np.nanmin(y), np.nanmax(y)
+        near = []
+        for bx, by, amp, sig in self.terrain.bumps:
+            dx = max(xmin - bx, 0.0, bx - xmax)
+            dy = max(ymin - by, 0.0, by - ymax)
+            if dx * dx + dy * dy < (10.0 * sig) ** 2:
+                near.append((bx, by, amp, sig))
+        return near
+
+    def height_grad(self, x: NDArray, y: NDArray, bumps) -> tuple[NDArray, NDArray, NDArray]:
+        """H, dH/dx, dH/dy at (x, y) (the terrain's formula, the given bumps)."""
+        t = self.terrain
+        span = t.x_deep - t.x_land
+        s = np.clip((x - t.x_land) * (1.0 / span), 0.0, 1.0)
+        drop = t.land_height + t.max_depth
+        one_s = 1.0 - s
+        gx = s * one_s
+        gx *= -drop * 6.0 / span                       # zero where s is clipped to 0 or 1
+        z = (3.0 - 2.0 * s) * s * s
+        z *= -drop
+        z += t.water_level + t.land_height
+        gy = np.zeros_like(z)
+        for bx, by, amp, sig in bumps:
+            ex, ey = x - bx, y - by
+            e = ex * ex
+            e += ey * ey
+            e *= -0.5 / (sig * sig)
+            np.exp(e, out=e)
+            e *= amp
+            z += e
+            e *= 1.0 / (sig * sig)
+            ex *= e
+            ey *= e
+            gx -= ex
+            gy -= ey
+        a, wl, th = t.ripple
+        if a:
+            w = 2.0 * np.pi / wl
+            ph = x * (w * np.cos(th)) + y * (w * np.sin(th))
+            z += a * np.sin(ph)
+            c = np.cos(ph)
+            gx += c * (a * w * np.cos(th))
+            gy += c * (a * w * np.sin(th))
+        return z, gx, gy
+
+    def solve(self, o: NDArray, d: NDArray, t0: NDArray, t_lo: NDArray, t_hi: NDArray, bumps,
+              first: tuple[NDArray, NDArray, NDArray] | None = None) -> NDArray:
+        """Ray parameters of the hits of rays o + t·d (N, 3) from ``t0``; [t_lo, t_hi] brackets the root
+        (f(t_lo) >= 0 >= f(t_hi)); ``first``: H and its gradient at ``t0`` when known. A ray is done when
+        its Newton step falls below ``tol`` (the error after it is of the order of the step squared);
+        rays not done after ``iterations`` steps, or off their bracket, are bisected. NaN where the
+        bracket holds no root."""
+        t = t0.copy()
+        act = np.arange(len(t))
+        for k in range(self.iterations):
+            if act.size == 0:
+                break
+            oa, da, ta = o[act], d[act], t[act]
+            if k == 0 and first is not None:
+                h, gx, gy = first
+            else:
+                h, gx, gy = self.height_grad(oa[:, 0] + ta * da[:, 0], oa[:, 1] + ta * da[:, 1], bumps)
+            f = oa[:, 2] + ta * da[:, 2] - h
+            step = f / (da[:, 2] - gx * da[:, 0] - gy * da[:, 1])
+            t[act] = ta - step
+            act = act[~(np.abs(step) <= self.tol)]
+        bad = np.zeros(len(t), bool)
+        bad[act] = True
+        bad |= ~(t >= t_lo - 1e-9) | ~(t <= t_hi + 1e-9)
+        if bad.any():
+            t[bad] = self._bisect(o[bad], d[bad], t_lo[bad], t_hi[bad], bumps)
+        return t
+
+    def _bisect(self, o, d, lo, hi, bumps):
+        lo, hi = lo.copy(), hi.copy()
+
+        def f(t):
+            p = o + t[:, None] * d
+            return p[:, 2] - self.height_grad(p[:, 0], p[:, 1], bumps)[0]
+
+        ok = (f(lo) >= 0.0) & (f(hi) <= 0.0)
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            above = f(mid) > 0.0
+            lo = np.where(above, mid, lo)
+            hi = np.where(above, hi, mid)
+            if np.all(hi - lo < self.tol):
+                break
+        return np.where(ok, 0.5 * (lo + hi), np.nan)
+
+
+def _pixel_rays(camera: Camera, pose: Pose, u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Unit world directions (len(v)·len(u), 3) of the pixels (u, v) of a grid (row-major; COLMAP pixels)."""
+    if not camera.has_distortion:
+        fx, fy = camera.focal
+        cx, cy = camera.principal_point
+        xn = np.broadcast_to((u - cx) / fx, (len(v), len(u))).ravel()
+        yn = np.repeat((v - cy) / fy, len(u))
+    else:
+        gu, gv = np.meshgrid(u, v)
+        xy = camera.cam_from_img(np.column_stack([gu.ravel(), gv.ravel()]))
+        xn, yn = xy[:, 0], xy[:, 1]
+    inv = 1.0 / np.sqrt(xn * xn + yn * yn + 1.0)
+    r = pose.rotation
+    d = np.empty((xn.size, 3))
+    for k in range(3):
+        d[:, k] = (r[k, 0] * xn + r[k, 1] * yn + r[k, 2]) * inv
+    return d
+
+
+def _trace(d: NDArray, centre: NDArray, hit: "TerrainHit", surface: Surface | None, ior: float,
+           z_guess: NDArray | None = None) -> NDArray[np.float64]:
+    """Ground points (N, 3) of the rays ``centre + t·d``; ``z_guess``: heights near the hits to start from."""
+    n = len(d)
+    c = np.broadcast_to(centre, d.shape)
+    z_lo, z_hi = hit.z_range
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_top = np.maximum((z_hi - centre[2]) / d[:, 2], 0.0)
+        t_bot = (z_lo - centre[2]) / d[:, 2]
+    if surface is None:
+        t_s, s = t_bot, c + t_bot[:, None] * d
+        crossed = np.zeros(n, bool)
+    else:
+        t_s, s = surface.intersect(c, d)
+        crossed = np.isfinite(t_s)
+    sx, sy = np.where(crossed, s[:, 0], c[:, 0]), np.where(crossed, s[:, 1], c[:, 1])
+    # every ground point these rays can meet lies over the straight rays' span between the terrain's bounds
+    # (a refracted ray bends towards the vertical): the bumps near it are all that count
+    ends = [c + np.nan_to_num(t)[:, None] * d for t in (t_top, t_bot)]
+    bumps = hit.bumps_near(np.concatenate([e[:, 0] for e in ends]), np.concatenate([e[:, 1] for e in ends]))
+    h_s, gx_s, gy_s = hit.height_grad(sx, sy, bumps)
+    wet = crossed & (h_s < s[:, 2])
+    out = np.full((n, 3), np.nan)
+    dry = ~wet & (d[:, 2] < 0.0)
+    if dry.any():
+        dd = d[dry]
+        # start where the ray reaches the guessed height, else the height under its surface crossing
+        z0 = np.where(crossed[dry], h_s[dry], hit.height_grad(c[dry, 0], c[dry, 1], bumps)[0])
+        if z_guess is not None:
+            z0 = np.where(np.isfinite(z_guess[dry]), z_guess[dry], z0)
+        t0 = np.clip((z0 - centre[2]) / dd[:, 2], t_top[dry], t_bot[dry])
+        hi = np.where(crossed[dry], np.minimum(t_s[dry], t_bot[dry]), t_bot[dry])
+        t = hit.solve(c[dry], dd, t0, t_top[dry], hi, bumps)
+        out[dry] = c[dry] + t[:, None] * dd
+    if wet.any():
+        sw = s[wet]
+        dw = surface.refract(d[wet], ior, at=sw)
+        ok = np.isfinite(dw[:, 2]) & (dw[:, 2] < 0.0)
+        sw, dw = sw[ok], dw[ok]
+        idx = np.flatnonzero(wet)[ok]
+        t_lo = np.zeros(len(sw))
+        t_hi = (z_lo - sw[:, 2]) / dw[:, 2]
+        if z_guess is None:
+            t = hit.solve(sw, dw, t_lo, t_lo, t_hi, bumps, first=(h_s[idx], gx_s[idx], gy_s[idx]))
+        else:
+            zg = np.where(np.isfinite(z_guess[idx]), z_guess[idx], h_s[idx])
+            t = hit.solve(sw, dw, np.clip((zg - sw[:, 2]) / dw[:, 2], 0.0, t_hi), t_lo, t_hi, bumps)
+        out[idx] = sw + t[:, None] * dw
+    return out
+
+
+def trace_rows(camera: Camera, pose: Pose, hit: "TerrainHit", surface: Surface | None, ior: float,
+               r0: int, r1: int, coarse: int = 8) -> NDArray[np.float64]:
+    """Ground points (N, 3) seen by the pixels of rows r0..r1-1 (row-major): straight to land above the
+    surface, refracted (the core's Snell, about the surface's normal where the ray enters) to ground under
+    it; NaN where a ray meets no ground.
+
+    Every ``coarse``-th pixel (in both directions) is solved first; the heights of its hits, interpolated,
+    start the Newton steps of the others (a guess only: each pixel is solved to the same tolerance)."""
+    u = np.arange(camera.width) + 0.5
+    v = np.arange(r0, r1) + 0.5
+    guess = None
+    if coarse > 1 and (r1 - r0) * camera.width >= 64 * coarse * coarse:
+        uc = np.arange(0, camera.width + coarse - 1, coarse) + 0.5
+        vc = np.arange(r0, r1 + coarse - 1, coarse) + 0.5
+        zc = _trace(_pixel_rays(camera, pose, uc, vc), pose.centre, hit, surface, ior)[:, 2]
+        zc = zc.reshape(len(vc), len(uc)).astype(np.float32)
+        mx = np.broadcast_to((np.arange(camera.width, dtype=np.float32) / coarse)[None], (r1 - r0, camera.width))
+        my = np.broadcast_to((np.arange(r1 - r0, dtype=np.float32) / coarse)[:, None], (r1 - r0, camera.width))
+        guess = cv2.remap(zc, np.ascontiguousarray(mx), np.ascontiguousarray(my), cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE).astype(np.float64).ravel()
+    return _trace(_pixel_rays(camera, pose, u, v), pose.centre, hit, surface, ior, guess)
+
+
+def render_frame(camera: Camera, pose: Pose, hit: TerrainHit, surface: Surface | None, ior: float,
+                 texture: Callable[[NDArray, NDArray], NDArray], chunk_pixels: int = 1 << 16, threads: int = 1,
+                 raw: bool = False) -> NDArray:
+    """One grey photo from the generator, in chunks of whole rows (about ``chunk_pixels`` each), ``threads``
+    chunks at a time (numpy lets go of the GIL in its large operations); memory beyond the photo stays at a few
+    chunks. uint8, or with ``raw`` the texture values as float64 (NaN where no ground is seen)."""
+    rows = max(1, chunk_pixels // camera.width)
+    out = np.zeros((camera.height, camera.width), np.float64 if raw else np.uint8)
+
+    def one(r0: int) -> None:
+        r1 = min(camera.height, r0 + rows)
+        p = trace_rows(camera, pose, hit, surface, ior, r0, r1)
+        ok = np.isfinite(p[:, 0])
+        val = np.full(len(p), np.nan) if raw else np.zeros(len(p), np.uint8)
+        v = texture(p[ok, 0], p[ok, 1])
+        val[ok] = v if raw else np.rint(v)
+        out[r0:r1] = val.reshape(r1 - r0, camera.width)
+
+    starts = range(0, camera.height, rows)
+    if threads <= 1:
+        for r0 in starts:
+            one(r0)
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(one, starts))
+    return out
+
+
+def texture_of(survey) -> Callable[[NDArray, NDArray], NDArray]:
+    """The generator's texture for ``survey``: value noise at its GSD, seeded by its plan."""
+    return ValueNoise(survey.plan.gsd, survey.plan.seed).values
+
+
+def render_survey_fast(survey, folder: str, water: bool, threads: int = 1, jpeg_quality: int = 0,
+                       progress: Callable[[int, int, str], None] | None = None,
+                       cancelled: Callable[[], bool] | None = None,
+                       texture: Callable[[NDArray, NDArray], NDArray] | None = None,
+                       chunk_pixels: int = 1 << 16) -> list[str]:
+    """The generator's photos of a :class:`~.scene.Survey` into ``folder`` (grey PNG, or JPEG of
+    ``jpeg_quality``), skipping those already there; through the horizontal water plane when ``water``."""
+    from ..core.surface import WaterSurface
+
+    os.makedirs(folder, exist_ok=True)
+    ext = ".jpg" if jpeg_quality else ".png"
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if jpeg_quality else [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    surface = WaterSurface.horizontal(survey.plan.water_level) if water else None
+    hit = TerrainHit(survey.terrain)
+    tex = texture or texture_of(survey)
+    paths = [os.path.join(folder, os.path.splitext(im.name)[0] + ext) for im in survey.block.images]
+    todo = [(im, p) for im, p in zip(survey.block.images, paths) if not os.path.isfile(p)]
+    for k, (im, path) in enumerate(todo):
+        if cancelled is not None and cancelled():
+            break
+        img = render_frame(survey.block.camera_of(im), im.pose, hit, surface, survey.ior, tex,
+                           chunk_pixels=chunk_pixels, threads=threads)
+        with atomic_path(path, ext) as tmp:
+            if not cv2.imwrite(tmp, img, params):
+                raise OSError(f"OpenCV cannot write {tmp}")
+        if progress is not None:
+            progress(k + 1, len(todo), os.path.basename(path))
+    return paths
+
+
+def generate(out: str, plan, ior: float, dry: bool = False, also_dry: bool = False, land_height: float = 3.0,
+             max_depth: float = 6.0, checkpoints: int = 40, jpeg_quality: int = 0, threads: int = 1,
+             progress: Callable[[int, int, str], None] | None = None, cancelled: Callable[[], bool] | None = None,
+             position_noise: float = 0.02, shore_x: float | None = None) -> dict:
+    """``simulate``'s block (the same cameras, truth, check points, positions, calibration and survey.json,
+    written by the same core writers) with the generator's photos (:func:`render_survey_fast`) instead of
+    Cycles': no bpy, for speed and scale. survey.json's ``render`` is ``{"renderer": "analytic", ...}``, so a
+    folder of Cycles photos is never topped up with generated ones, nor the reverse."""
+    import json
+
+    from ..core.atomic import read_json, write_json
+    from ..core.checkpoints import write_checkpoints
+    from ..core.errors import SettingsError
+    from ..core.io_colmap import write_colmap
+    from ..core.io_geotiff import write_geotiff
+    from ..core.io_metashape import write_metashape_xml
+    from ..core.progress import check_cancel
+    from .scene import PLAN_FIELDS_SINCE, check_points, make_survey
+
+    if not (np.isfinite(position_noise) and position_noise >= 0):
+        raise SettingsError(f"position noise {position_noise} must be a number of metres, 0 or more")
+    if threads < 1:
+        raise SettingsError(f"threads {threads} must be 1 or more")
+    survey = make_survey(plan, ior, land_height, max_depth, shore_x)
+    desc = survey.describe()
+    desc["render"] = {"renderer": "analytic", "jpeg_quality": int(jpeg_quality)}
+    desc["photos_have_water"] = not dry
+    desc["position_noise"] = position_noise
+    desc["shore_x"] = shore_x
+    meta_path = os.path.join(out, "survey.json")
+    if os.path.isfile(meta_path):
+        old = read_json(meta_path)
+        if isinstance(old.get("plan"), dict):
+            old["plan"] = {**PLAN_FIELDS_SINCE, **old["plan"]}
+        if {k: old.get(k) for k in desc} != json.loads(json.dumps(desc)):
+            raise SettingsError(f"{out} holds a different simulated block (survey.json differs): "
+                                "choose another folder or delete it")
+    os.makedirs(out, exist_ok=True)
+    ext = ".jpg" if jpeg_quality else ".png"
+    block = survey.block
+    block = Block(block.cameras, [BlockImage(os.path.splitext(im.name)[0] + ext, im.camera_id, im.pose)
+                                  for im in block.images], block.origin, block.crs, block.source)
+    write_colmap(block, os.path.join(out, "colmap"))
+    write_metashape_xml(block, os.path.join(out, "cameras.xml"))
+    write_geotiff(survey.terrain.raster(survey.extent, plan.gsd), os.path.join(out, "truth_dsm.tif"))
+    write_checkpoints(os.path.join(out, "checkpoints.csv"), check_points(survey.terrain, block, checkpoints, plan.seed))
+    write_positions(os.path.join(out, "positions.csv"), block, position_noise, plan.seed)
+    write_calibration(os.path.join(out, "calibration", "cameras.txt"), block)
+    write_json(meta_path, desc, sort_keys=False)
+    jobs = [("photos", not dry)] + ([("photos_dry", False)] if also_dry and not dry else [])
+    total, done = len(block.images) * len(jobs), 0
+    for folder, water in jobs:
+        def step(k: int, n: int, name: str, base: int = done, label: str = folder) -> None:
+            if progress is not None:
+                progress(base + k, total, f"{label}/{name}")
+
+        check_cancel(cancelled, "rendering")
+        render_survey_fast(survey, os.path.join(out, folder), water, threads, jpeg_quality, step, cancelled)
+        done += len(block.images)
+    check_cancel(cancelled, "rendering")
+    return {"out": out, "photos": len(block.images), "gsd": plan.gsd, "water_level": plan.water_level,
+            "ior": survey.ior, "folders": [f for f, _ in jobs], "renderer": "analytic"}
+
+
+def write_positions(path: str, block: Block, noise: float, seed: int) -> None:
+    """``name,x,y,z``: the block's camera centres (its frame) plus N(0, noise) per coordinate (seed + 3000)."""
+    rng = np.random.default_rng(seed + 3000)
+    centres = np.array([im.pose.centre for im in block.images]) + block.origin
+    if noise > 0:
+        centres = centres + rng.normal(0.0, noise, centres.shape)
+    with atomic_path(path, ".csv") as tmp, open(tmp, "w", encoding="utf-8", newline="") as fh:
+        fh.write("name,x,y,z\n")
+        for im, c in zip(block.images, centres):
+            fh.write(f"{im.name},{c[0]:.6f},{c[1]:.6f},{c[2]:.6f}\n")
+
+
+def write_calibration(path: str, block: Block) -> None:
+    """The block's camera(s) as a COLMAP ``cameras.txt`` at ``path``."""
+    import shutil
+    import tempfile
+
+    from ..core.io_colmap import write_colmap
+
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".calib-", dir=folder) as tmp:
+        write_colmap(block, os.path.join(tmp, "model"), binary=False)
+        with atomic_path(path, ".txt") as out:
+            shutil.copyfile(os.path.join(tmp, "model", "cameras.txt"), out)

@@ -18,13 +18,11 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import asdict
 
 import numpy as np
 
-from ..core.atomic import atomic_path, read_json, write_json
+from ..core.atomic import read_json, write_json
 from ..core.block import Block, BlockImage
 from ..core.checkpoints import write_checkpoints
 from ..core.errors import SettingsError
@@ -32,6 +30,7 @@ from ..core.io_colmap import write_colmap
 from ..core.io_geotiff import write_geotiff
 from ..core.io_metashape import write_metashape_xml
 from ..core.progress import Progress, CancelCheck, check_cancel
+from .analytic import write_calibration, write_positions   # bpy-free, shared with the generator
 from .scene import PLAN_FIELDS_SINCE, FlightPlan, check_points, make_survey
 from .cycles import RenderSettings, render_survey
 
@@ -47,28 +46,6 @@ def _same_settings(old: dict, desc: dict) -> bool:
     if isinstance(old.get("plan"), dict):
         old["plan"] = {**PLAN_FIELDS_SINCE, **old["plan"]}
     return {k: old.get(k) for k in desc} == json.loads(json.dumps(desc))
-
-
-def write_positions(path: str, block: Block, noise: float, seed: int) -> None:
-    """``name,x,y,z``: the block's camera centres (its frame) plus N(0, noise) per coordinate."""
-    rng = np.random.default_rng(seed + 3000)
-    centres = np.array([im.pose.centre for im in block.images]) + block.origin
-    if noise > 0:
-        centres = centres + rng.normal(0.0, noise, centres.shape)
-    with atomic_path(path, ".csv") as tmp, open(tmp, "w", encoding="utf-8", newline="") as fh:
-        fh.write("name,x,y,z\n")
-        for im, c in zip(block.images, centres):
-            fh.write(f"{im.name},{c[0]:.6f},{c[1]:.6f},{c[2]:.6f}\n")
-
-
-def write_calibration(path: str, block: Block) -> None:
-    """The block's camera(s) as a COLMAP ``cameras.txt`` at ``path``."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix=".calib-", dir=folder) as tmp:
-        write_colmap(block, os.path.join(tmp, "model"), binary=False)
-        with atomic_path(path, ".txt") as out:
-            shutil.copyfile(os.path.join(tmp, "model", "cameras.txt"), out)
 
 
 def simulate(out: str, plan: FlightPlan, ior: float, dry: bool = False, also_dry: bool = False,
