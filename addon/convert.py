@@ -315,13 +315,68 @@ def refresh_ior(settings) -> None:
 
 
 # ------------------------------------------------------------------------------------------ runs
-def correction_settings(scene: bpy.types.Scene):
+def correction_settings(scene: bpy.types.Scene, block: Block | None = None):
+    """The panel's correction as :class:`core.pipeline.CorrectionSettings`: the water (the level, or the shoreline
+    fit as the surface), the re-orientation (auto: :func:`core.io_colmap.default_reorient` of ``block``)."""
+    from ..core.io_colmap import default_reorient
     from ..core.pipeline import CorrectionSettings
 
     s = scene.bathywarp
-    return CorrectionSettings(water_level=water_level_of(scene), ior=float(s.ior), mode=s.mode,
+    level, surface = correction_water(scene, block)
+    if s.reorient == "auto":
+        reorient = default_reorient(block) if block is not None else "none"
+    else:
+        reorient = s.reorient
+    return CorrectionSettings(water_level=level, water_surface=surface, ior=float(s.ior), mode=s.mode,
                               iterations=int(s.iterations), tolerance=float(s.tolerance) or None,
-                              step=int(s.step), dsm_source=s.dsm_source, relaxation=float(s.relaxation))
+                              step=int(s.step), dsm_source=s.dsm_source, relaxation=float(s.relaxation),
+                              reorient=reorient)
+
+
+def correction_water(scene: bpy.types.Scene, block: Block | None = None):
+    """(water_level, water_surface) as the CLI's ``correct`` takes them: the level alone (a horizontal plane), or
+    the shoreline fit read by :func:`core.surface.water_surface_from` (as ``--water-surface FIT.json``: a tilted
+    plane, or the TIN's raster on the DSM's grid) with its mean height under the cameras as the level."""
+    import tempfile
+
+    from ..core.errors import BathywarpError
+    from ..core.surface import WaterSurface, water_surface_from
+
+    s = scene.bathywarp
+    if s.water_source != "fit":
+        return water_level_of(scene), None
+    if not s.water_fit:
+        raise BathywarpError("the water surface is the shoreline fit: run Fit From Shoreline first (Water panel), "
+                             "or choose the water level")
+    model = json.loads(s.water_fit)
+    origin = block.origin if block is not None else block_origin(s)
+    with tempfile.TemporaryDirectory(prefix="bathywarp-water-") as tmp:
+        path = os.path.join(tmp, "water_surface.json")
+        if model["model"] == "tin":
+            model["raster"] = os.path.join(tmp, "water_surface.tif")
+            _write_tin_raster(s, model, model["raster"])
+        with open(path, "w", encoding="utf-8") as fh:
+            json.dump(model, fh)
+        surface = water_surface_from(path=path, origin=origin)
+    if isinstance(surface, WaterSurface) and surface.is_horizontal:
+        return float(surface.offset), None
+    centres = block.centres[:, :2] if block is not None else np.array([model["centroid"]])
+    return float(surface.level_near(centres)), surface
+
+
+def _write_tin_raster(settings, model: dict, path: str) -> None:
+    """The fitted TIN as ``water-level --out`` writes it beside the JSON: on the DSM's grid (else 1/200 of the
+    points' extent), in the fit's original coordinates (its frame plus its origin)."""
+    from ..core.io_geotiff import write_geotiff
+    from ..core.waterfit import fit_water_level, surface_raster
+
+    pts = np.asarray(model["tin_points"], dtype=np.float64)
+    fit = fit_water_level(pts[:, :2], pts[:, 2], "tin", threshold=float("inf"))   # the same TIN: through its points
+    o = np.asarray(model["origin"], dtype=np.float64)
+    dsm = load_raster(model["dsm"], o) if model.get("dsm") and os.path.isfile(model["dsm"]) else None
+    cell = None if dsm is not None else (float(np.ptp(pts[:, :2], axis=0).max()) / 200.0 or 1.0)
+    raster = surface_raster(fit, pts[:, :2], like=dsm, cell=cell)
+    write_geotiff(raster.shifted(o[0], o[1], o[2]), path)
 
 
 def iteration_collection(scene: bpy.types.Scene, k: int) -> bpy.types.Collection:

@@ -324,7 +324,13 @@ class BATHYWARP_OT_run_correction(JobOperator, bpy.types.Operator):
             raise BathywarpError("import the cameras and photos first")
         from ..core.pipeline import run_correction, validate
 
-        settings = convert.correction_settings(context.scene)
+        settings = convert.correction_settings(context.scene, block)
+        settings.check()
+        positions_path = convert.abspath(s.reorient_positions) or None
+        if positions_path and settings.reorient == "none":
+            raise BathywarpError("the positions are the datum of a re-orientation: they need Re-orient ba or "
+                                 "retriangulate" + (" (auto chose none for these poses)" if s.reorient == "auto"
+                                                    else ""))
         out = convert.abspath(s.out_dir)
         if not out:
             raise BathywarpError("choose a run folder (save the .blend first for a relative one)")
@@ -332,12 +338,19 @@ class BATHYWARP_OT_run_correction(JobOperator, bpy.types.Operator):
         resume = convert.abspath(s.resume_with) or None
         ref = convert.abspath(s.reference_path)
         validate(block, settings, {"--dsm": dsm, "--resume-with": resume, "--reference": ref or None})
+        positions = None
+        if positions_path:
+            from ..core.adjust import read_positions
+            from ..core.outputs import check_output
+
+            check_output(out, {"--positions": positions_path})
+            positions = read_positions(positions_path)
         reference, dsm, resume = (convert.load_raster(p, convert.block_origin(s)) if p else None
                                   for p in (ref, dsm, resume))
 
         def work(progress, cancelled):
             return run_correction(block, out, settings, provisional_dsm=dsm, resume_with=resume,
-                                  reference=reference, progress=progress, cancelled=cancelled)
+                                  reference=reference, progress=progress, cancelled=cancelled, positions=positions)
         return work, out
 
     def _finish(self, context, report: dict, out: str):

@@ -166,6 +166,12 @@ class BATHYWARP_PT_correction(_Panel, bpy.types.Panel):
         sub.prop(s, "dsm_source")
         if s.dsm_source == "external":
             sub.prop(s, "resume_with")
+        col.prop(s, "water_source", expand=True)
+        if s.water_source == "fit" and not s.water_fit:
+            col.label(text="no shoreline fit yet (Water panel: Fit From Shoreline)")
+        col.prop(s, "reorient")
+        if s.reorient != "none":
+            col.prop(s, "reorient_positions")
         col.prop(s, "out_dir")
         col.prop(s, "reference_path")
         _draw_job(col, s, "correction", "status", (("bathywarp.run_correction", "PLAY"),

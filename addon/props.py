@@ -164,6 +164,18 @@ class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
     resume_with: StringProperty(name="External DSM", subtype="FILE_PATH", **PATH,
                                 description="The DSM you built for the iteration the run waits for")
     out_dir: StringProperty(name="Run folder", subtype="DIR_PATH", **PATH, default="//bathywarp_run/")
+    reorient: EnumProperty(name="Re-orient", default="auto", items=[
+        ("auto", "Auto", "Retriangulate for poses Bathywarp estimated (Orient Photos, Refine Orientation, "
+         "'bathywarp sfm' / 'reorient'), none for poses from elsewhere (as the command line)"),
+        ("none", "None", "Use the poses as given"),
+        ("ba", "Bundle adjustment", "Re-orient the photos through the water once, before iteration 0"),
+        ("retriangulate", "Retriangulate", "Orient each iteration's corrected photos afresh")])
+    reorient_positions: StringProperty(name="Positions", subtype="FILE_PATH", **PATH,
+                                       description="With re-orientation: camera positions CSV name,x,y,z[,sigma] as "
+                                       "the datum (block frame); empty: the cameras' own centres")
+    water_source: EnumProperty(name="Water surface", default="level", items=[
+        ("level", "Level", "The water level (the plane's Z): a horizontal surface"),
+        ("fit", "Shoreline fit", "The Water panel's last Fit From Shoreline (horizontal, tilted or TIN)")])
     reference_path: StringProperty(name="Reference", subtype="FILE_PATH", **PATH,
                                    description="A true / surveyed surface to colour and report against")
     # Run state (set by the running job)

@@ -223,3 +223,79 @@ def test_bad_input_is_one_line_and_leaves_the_scene(beach_dsm, tmp_path):
         assert status == ["CANCELLED"] and text in line, (key, line)
         assert len(line.strip().splitlines()) == 1, (key, line)
         assert out[key + "_unchanged"], key
+
+
+def test_correction_takes_the_fit_and_the_reorientation(tmp_path):
+    """Correction panel: Water surface = the shoreline fit (as --water-surface FIT.json), Re-orient and its positions
+    (as the CLI's correct)."""
+    from bathywarp.core.surface import RasterWaterSurface
+    from tests.test_addon_import_real import ODM
+    from tests.test_waterfit import curved
+
+    xy, z, _ = rtk_river()
+    rng = np.random.default_rng(8)
+    txy = rng.uniform(0.0, 200.0, (60, 2)) * [1.0, 0.3]
+    tz = curved(txy[:, 0], txy[:, 1])
+    positions = tmp_path / "positions.csv"
+    positions.write_text("name,x,y,z\nIMG_1,0,0,100\n")
+    out = _run("""
+    def attempt(**kw):
+        try:
+            st = convert.correction_settings(scene, kw.get("block"))
+            st.check()
+            return {"level": st.water_level, "reorient": st.reorient, "surface": repr(type(st.water_surface).__name__),
+                    "heights": None if st.water_surface is None else
+                    st.water_surface.height_at(np.array(P[:, 0]), np.array(P[:, 1])).tolist()}
+        except Exception as exc:
+            return {"error": str(exc)}
+    r = {}
+    s.water_level = 0.5
+    s.water_source = "fit"
+    r["no_fit"] = attempt()
+    xyz = np.array(json.loads(os.environ["XYZ"]))
+    P = xyz[:, :2]
+    mesh("RTK", xyz, [True] * len(xyz))
+    run(bpy.ops.bathywarp.fit_shoreline, model="tilted", heights="MEASURED")
+    r["tilted"] = attempt()
+    r["tilted_level"] = s.water_level
+    s.reorient = "ba"
+    r["tilted_ba"] = attempt()
+    s.reorient = "auto"
+    s.water_source = "level"
+    r["level"] = attempt()
+    bpy.ops.object.mode_set(mode="OBJECT")
+    txyz = np.array(json.loads(os.environ["TIN"]))
+    P = txyz[:, :2]
+    mesh("Curved", txyz, [True] * len(txyz))
+    run(bpy.ops.bathywarp.fit_shoreline, model="tin", heights="MEASURED")
+    s.water_source = "fit"
+    r["tin"] = attempt()
+    bpy.ops.object.mode_set(mode="OBJECT")
+    s.water_source = "level"
+    r["odm"] = run(bpy.ops.bathywarp.import_cameras, cameras=os.environ["ODM"])
+    from bathywarp.addon.convert import current_block
+    r["auto"] = attempt(block=current_block(s))
+    s.reorient_positions = os.environ["POS"]
+    s.out_dir = os.environ["TMP"] + "/run"
+    r["positions"] = run(bpy.ops.bathywarp.run_correction)
+    r["positions_kept"] = s.reorient_positions
+    print(json.dumps(r))
+    """, tmp_path, XYZ=json.dumps(np.column_stack([xy, z]).tolist()), TIN=json.dumps(np.column_stack([txy, tz]).tolist()),
+               ODM=ODM, POS=str(positions))
+    assert "run Fit From Shoreline first" in out["no_fit"]["error"]
+    core = fit_water_level(xy, z, "tilted")
+    t = out["tilted"]
+    assert t["surface"] == "'WaterSurface'" and t["reorient"] == "none"
+    np.testing.assert_allclose(t["heights"], core.height_at(xy[:, 0], xy[:, 1]), atol=1e-3)
+    assert abs(t["level"] - out["tilted_level"]) < 0.5           # the mean height near the (here: the fit's) centre
+    assert "horizontal" in out["tilted_ba"]["error"], out["tilted_ba"]          # ba needs a horizontal water
+    assert out["level"]["surface"] == "'NoneType'" and out["level"]["level"] == pytest.approx(out["tilted_level"])
+    tin = out["tin"]
+    assert tin["surface"] == f"'{RasterWaterSurface.__name__}'"
+    h = np.array(tin["heights"])
+    ok = np.isfinite(h)
+    assert ok.mean() > 0.8 and np.abs(h[ok] - tz[ok]).max() < 0.02      # the TIN's raster at its own points
+    assert out["odm"][0] == ["FINISHED"] and out["auto"]["reorient"] == "none"   # ODM's poses are used as given
+    status, line = out["positions"]
+    assert status == ["CANCELLED"] and "need Re-orient ba or retriangulate (auto chose none" in line, line
+    assert out["positions_kept"]
