@@ -817,11 +817,12 @@ def _remove_object(name: str) -> None:
             bpy.data.meshes.remove(mesh)
 
 
-def residuals_to_object(scene: bpy.types.Scene, xyz: np.ndarray, edges: list, residuals: np.ndarray) -> \
-        bpy.types.Object:
+def residuals_to_object(scene: bpy.types.Scene, xyz: np.ndarray, edges: list, residuals: np.ndarray,
+                        limit: float | None = None) -> bpy.types.Object:
     """:data:`SHORE_RESIDUALS`: a marker (octahedron) at each shoreline point and a ribbon standing on the line,
-    coloured by the residual (measured minus fitted) from blue (below the surface) through white to red (above);
-    the residual is also the float attribute :data:`RESIDUAL_ATTRIBUTE`. Replaces the previous one."""
+    coloured by the residual (measured minus fitted) from blue (below the surface) through white to red (above),
+    full colour at ``limit`` (the outlier threshold; default the largest residual); the residual is also the float
+    attribute :data:`RESIDUAL_ATTRIBUTE`. Replaces the previous one."""
     _remove_object(SHORE_RESIDUALS)
     n = len(xyz)
     diag = float(np.hypot(*np.ptp(xyz[:, :2], axis=0))) if n > 1 else 1.0
@@ -841,7 +842,9 @@ def residuals_to_object(scene: bpy.types.Scene, xyz: np.ndarray, edges: list, re
     mesh = bpy.data.meshes.new(SHORE_RESIDUALS)
     mesh.from_pydata(verts.tolist(), [], faces)
     res = np.asarray(residuals, dtype=np.float64)
-    lim = max(float(np.nanmax(np.abs(res))) if n else 0.0, 1e-3)
+    if limit is None or not np.isfinite(limit) or limit <= 0.0:
+        limit = float(np.nanmax(np.abs(res))) if n else 0.0
+    lim = max(float(limit), 1e-3)
     set_colours(mesh, colour_map(res[owner], -lim, lim, diverging=True))
     attr = mesh.attributes.new(RESIDUAL_ATTRIBUTE, "FLOAT", "POINT")
     attr.data.foreach_set("value", res[owner].astype(np.float32))

@@ -279,7 +279,8 @@ class BATHYWARP_OT_fit_shoreline(bpy.types.Operator):
         fit = fit_water_level(shore.xy, z, s.shore_model)
         model = convert.water_fit_model(fit, shore, z, origin, dsm_path)
         # the fit stands: into the scene
-        convert.residuals_to_object(context.scene, np.column_stack([shore.xy, z]), edges, fit.residuals)
+        convert.residuals_to_object(context.scene, np.column_stack([shore.xy, z]), edges, fit.residuals,
+                                    fit.threshold)
         if fit.tin is not None:
             convert.tin_to_object(context.scene, fit.tin)
         else:
