@@ -9,6 +9,14 @@ pinhole exactly (focal in pixels, principal point at the image centre); lens
 distortion, when asked for, is applied afterwards by resampling a render with a
 margin, so the photos follow the recorded OPENCV model exactly.
 
+With waves (``survey.waves``, amplitude above 0) the water is a smooth-shaded grid mesh over the
+terrain's extent (vertices every wavelength / 16 or coarser, at most ``MAX_WAVE_VERTICES`` a side)
+displaced by the survey's sinusoids with each photo's own phases, its material the same
+refraction mixed by Fresnel with a slightly rough mirror (``GLINT_ROUGHNESS``), and a sun lamp
+(``SUN_STRENGTH``) at the survey's elevation and azimuth that only the mirror sees: saturated
+glints. The seabed stays emission-only, so the sun lights nothing else. At amplitude 0 the scene
+is the calm plane above, unchanged.
+
 Everything happens in a scene of its own that is removed afterwards, so running
 this inside a user's Blender session leaves their file as it was.
 """
@@ -24,13 +32,19 @@ from typing import Callable
 import bpy
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from ..blend import mesh_from_grid, pose_matrix
 from ..core.atomic import atomic_path
 from ..core.meshgrid import raster_mesh
 from ..core.camera import Camera
 from ..core.errors import SettingsError
+from ..core.raster import Raster
 from .scene import Survey
+
+#: the wavy water's mirror roughness (Cycles GGX) and the sun's strength (W/m^2): glints saturate
+GLINT_ROUGHNESS = 0.12
+SUN_STRENGTH = 6.0
 
 @dataclass(frozen=True)
 class RenderSettings:
@@ -101,12 +115,18 @@ def _seabed_material(gsd: float, seed: int) -> bpy.types.Material:
     return mat
 
 
-def _water_material(ior: float) -> bpy.types.Material:
-    mat, nt = _new_material("bathywarp_sim_water")
+def _refraction_node(nt: bpy.types.NodeTree, ior: float) -> bpy.types.Node:
+    """The water's Refraction BSDF: white, roughness 0, IOR n."""
     bsdf = nt.nodes.new("ShaderNodeBsdfRefraction")
     bsdf.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
     bsdf.inputs["Roughness"].default_value = 0.0
     bsdf.inputs["IOR"].default_value = ior
+    return bsdf
+
+
+def _water_material(ior: float) -> bpy.types.Material:
+    mat, nt = _new_material("bathywarp_sim_water")
+    bsdf = _refraction_node(nt, ior)
     out = nt.nodes.new("ShaderNodeOutputMaterial")
     nt.links.new(bsdf.outputs[0], out.inputs["Surface"])
     return mat
@@ -122,6 +142,75 @@ def _water_mesh(survey: Survey) -> bpy.types.Mesh:
     mesh.from_pydata(verts, [], [(0, 1, 2, 3)])   # counter-clockwise from above: normal +Z, into the air
     mesh.update()
     return mesh
+
+
+#: at most this many water vertices along a side of a wavy surface (its spacing is wavelength / 16 or coarser)
+MAX_WAVE_VERTICES = 1200
+
+
+def _wave_grid(survey: Survey) -> tuple[NDArray[np.float64], NDArray[np.float64], Raster]:
+    """The wavy water's vertex grid over the terrain's extent: (x, y) of its vertices and its raster."""
+    xmin, xmax, ymin, ymax = survey.extent
+    step = max(survey.waves.wavelength / 16.0, max(xmax - xmin, ymax - ymin) / MAX_WAVE_VERTICES)
+    cols, rows = int(np.ceil((xmax - xmin) / step)) + 1, int(np.ceil((ymax - ymin) / step)) + 1
+    r = Raster.empty(xmin - 0.5 * step, ymax + 0.5 * step, cols, rows, step)
+    gx, gy = np.meshgrid(r.x_centres(), r.y_centres())
+    return gx.ravel(), gy.ravel(), r.with_data(np.full((rows, cols), survey.plan.water_level))
+
+
+def wave_vertices(survey: Survey, x: NDArray[np.float64], y: NDArray[np.float64], photo: int) -> NDArray[np.float64]:
+    """(N, 3) water vertices at (x, y) for photo number ``photo`` (flight order) of the survey."""
+    phases = survey.waves.phases(len(survey.block.images))[photo]
+    return np.column_stack([x, y, survey.plan.water_level + survey.waves.height(x, y, phases)])
+
+
+def _wavy_water_mesh(survey: Survey) -> tuple[bpy.types.Mesh, NDArray[np.float64], NDArray[np.float64]]:
+    """A smooth-shaded grid mesh for the wavy water (flat until a photo's phases are set)."""
+    x, y, flat = _wave_grid(survey)
+    mesh = mesh_from_grid("bathywarp_sim_water", raster_mesh(flat))
+    mesh.polygons.foreach_set("use_smooth", np.ones(len(mesh.polygons), dtype=bool))
+    mesh.update()
+    return mesh, x, y
+
+
+def _set_waves(mesh: bpy.types.Mesh, survey: Survey, x: NDArray[np.float64], y: NDArray[np.float64],
+               photo: int) -> None:
+    mesh.vertices.foreach_set("co", wave_vertices(survey, x, y, photo).astype(np.float32).ravel())
+    mesh.update()
+
+
+def _wavy_water_material(ior: float, roughness: float = GLINT_ROUGHNESS) -> bpy.types.Material:
+    """Refraction (roughness 0, as the calm water) mixed by Fresnel with a slightly rough mirror."""
+    mat, nt = _new_material("bathywarp_sim_water")
+    refr = _refraction_node(nt, ior)
+    gloss = nt.nodes.new("ShaderNodeBsdfGlossy")
+    gloss.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+    gloss.inputs["Roughness"].default_value = roughness
+    with contextlib.suppress(TypeError, AttributeError):
+        gloss.distribution = "GGX"
+    fres = nt.nodes.new("ShaderNodeFresnel")
+    fres.inputs["IOR"].default_value = ior
+    mix = nt.nodes.new("ShaderNodeMixShader")
+    nt.links.new(fres.outputs["Fac"], mix.inputs["Fac"])
+    nt.links.new(refr.outputs[0], mix.inputs[1])
+    nt.links.new(gloss.outputs[0], mix.inputs[2])
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    nt.links.new(mix.outputs[0], out.inputs["Surface"])
+    return mat
+
+
+def _sun(scene: bpy.types.Scene, direction: NDArray[np.float64]) -> list:
+    """A sun lamp shining from ``direction`` (unit vector towards the sun): it lights only the glints."""
+    from mathutils import Vector
+
+    lamp = bpy.data.lights.new("bathywarp_sim_sun", "SUN")
+    lamp.energy = SUN_STRENGTH
+    lamp.angle = np.radians(0.53)
+    obj = bpy.data.objects.new("bathywarp_sim_sun", lamp)
+    obj.rotation_mode = "QUATERNION"
+    obj.rotation_quaternion = Vector(tuple(direction)).to_track_quat("Z", "Y")   # the lamp shines along -Z
+    scene.collection.objects.link(obj)
+    return [obj, lamp]
 
 
 def _margin(camera: Camera) -> int:
@@ -179,7 +268,7 @@ def render_survey(survey: Survey, folder: str, water: bool, settings: RenderSett
     margin = _margin(camera)
     ext = ".jpg" if settings.jpeg_quality else ".png"
     paths = [os.path.join(folder, os.path.splitext(im.name)[0] + ext) for im in survey.block.images]
-    todo = [(im, path) for im, path in zip(survey.block.images, paths) if not os.path.isfile(path)]
+    todo = [(i, im, path) for i, (im, path) in enumerate(zip(survey.block.images, paths)) if not os.path.isfile(path)]
     if not todo:
         return paths
     scene = bpy.data.scenes.new("bathywarp_sim")
@@ -189,9 +278,12 @@ def render_survey(survey: Survey, folder: str, water: bool, settings: RenderSett
         created += _world(scene) + _objects(scene, survey, water, settings)
         cam_obj, cam_data = _camera(scene, survey, camera, margin)
         created += [cam_obj, cam_data]
-        for k, (im, path) in enumerate(todo):
+        waves = _wave_state(created, survey) if water and survey.waves.active else None
+        for k, (i, im, path) in enumerate(todo):
             if cancelled is not None and cancelled():
                 break
+            if waves is not None:
+                _set_waves(waves[0], survey, waves[1], waves[2], i)
             cam_obj.matrix_world = pose_matrix(im.pose)
             _render_one(scene, path, camera, margin, ext, settings.jpeg_quality)
             if progress is not None:
@@ -241,14 +333,27 @@ def _objects(scene: bpy.types.Scene, survey: Survey, water: bool, settings: Rend
     terrain = bpy.data.objects.new("bathywarp_sim_terrain", mesh)
     scene.collection.objects.link(terrain)
     created = [terrain, mesh, mat]
-    if water:
+    if water and survey.waves.active:
+        wmesh, _, _ = _wavy_water_mesh(survey)
+        wmat = _wavy_water_material(survey.ior)
+        sun = survey.waves.sun_direction()
+        created += _sun(scene, sun) if sun is not None else []
+    elif water:
         wmesh = _water_mesh(survey)
         wmat = _water_material(survey.ior)
+    if water:
         wmesh.materials.append(wmat)
         wobj = bpy.data.objects.new("bathywarp_sim_water", wmesh)
         scene.collection.objects.link(wobj)
         created += [wobj, wmesh, wmat]
     return created
+
+
+def _wave_state(created: list, survey: Survey) -> tuple:
+    """(water mesh, vertex x, vertex y) of the wavy water among the created data-blocks."""
+    mesh = next(b for b in created if isinstance(b, bpy.types.Mesh) and b.name.startswith("bathywarp_sim_water"))
+    x, y, _ = _wave_grid(survey)
+    return mesh, x, y
 
 
 def _camera(scene: bpy.types.Scene, survey: Survey, camera: Camera, margin: int) -> tuple:
@@ -295,5 +400,5 @@ def _remove(created: list) -> None:
     for block in objects + [b for b in created if not isinstance(b, bpy.types.Object)]:
         collection = {bpy.types.Object: bpy.data.objects, bpy.types.Mesh: bpy.data.meshes,
                       bpy.types.Material: bpy.data.materials, bpy.types.Camera: bpy.data.cameras,
-                      bpy.types.World: bpy.data.worlds}[type(block)]
+                      bpy.types.World: bpy.data.worlds, bpy.types.SunLight: bpy.data.lights}[type(block)]
         collection.remove(block)
