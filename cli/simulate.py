@@ -20,6 +20,10 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
             along +x across the others through the block's centre; --shore-x X moves
             the shore line to x = X (block frame, land at x < X), e.g. far to -x so
             that whole strips lie over water.
+            Waves: --wave-amplitude M (default 0, calm) displaces the water mesh by
+            three sinusoids in different directions around --wave-length, with new
+            random phases for every photo (seeded, recorded in survey.json), and a sun
+            lamp (--sun-elevation, --sun-azimuth) makes glints on the water.
             The photos are ground truth through real refraction: use them to test a
             correction, and --dry (or --also-dry) for the same photos without water.
 
@@ -44,7 +48,8 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
             examples:
               bathywarp simulate block --ior 1.34 --also-dry
               bathywarp simulate small --format 480x360 --strips 2 --photos-per-strip 4 --samples 8
-              bathywarp simulate high --height 100 --water-level 2.5 --distortion=-0.05,0.01,0,0"""))
+              bathywarp simulate high --height 100 --water-level 2.5 --distortion=-0.05,0.01,0,0
+              bathywarp simulate wavy --wave-amplitude 0.1 --wave-length 5 --sun-elevation 65"""))
     p.add_argument("out", metavar="OUT", help="output folder (created)")
     g = p.add_argument_group("flight")
     g.add_argument("--height", type=float, default=60.0, metavar="M", help="flying height above the water (default 60)")
@@ -73,6 +78,16 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--shore-x", type=float, default=None, metavar="X",
                    help="x of the shore line in the block frame, land at x < X (default: 15-90%% of the "
                         "footprints' x extent is the slope, its shore where the slope meets the water)")
+    g.add_argument("--wave-amplitude", type=float, default=0.0, metavar="M",
+                   help="waves on the water: the most the surface moves off its level, metres (default 0: calm)")
+    g.add_argument("--wave-length", type=float, default=5.0, metavar="M",
+                   help="the waves' dominant wavelength, metres (default 5)")
+    g.add_argument("--wave-seed", type=int, default=None, metavar="S",
+                   help="seed of the waves' directions and per-photo phases (default: --seed)")
+    g.add_argument("--sun-elevation", type=float, default=70.0, metavar="DEG",
+                   help="with waves: a sun this high that the water reflects as glints, 0 for none (default 70)")
+    g.add_argument("--sun-azimuth", type=float, default=135.0, metavar="DEG",
+                   help="with waves: the sun's direction, degrees from +y towards +x (default 135)")
     g.add_argument("--checkpoints", type=int, default=40, metavar="N", help="number of check points (default 40)")
     g.add_argument("--dry", action="store_true", help="render without water into OUT/photos")
     g.add_argument("--also-dry", action="store_true", help="also render the same photos without water into OUT/photos_dry")
@@ -98,13 +113,17 @@ def _run_simulate(args: argparse.Namespace) -> dict:
     from ..sim import cycles
     from ..sim import simulate as sim
     plan = _plan_from(args)
+    waves = sim.Waves(amplitude=args.wave_amplitude, wavelength=args.wave_length,
+                      seed=args.seed if args.wave_seed is None else args.wave_seed,
+                      sun_elevation=args.sun_elevation, sun_azimuth=args.sun_azimuth)
     settings = cycles.RenderSettings(samples=args.samples, threads=args.threads, jpeg_quality=args.jpeg)
     from ..core.progress import ProgressBar
 
     bar = None if args.json else ProgressBar("render")
     res = sim.simulate(args.out, plan, ior_from(args), dry=args.dry, also_dry=args.also_dry,
                        land_height=args.land_height, max_depth=args.max_depth, checkpoints=args.checkpoints,
-                       settings=settings, progress=bar, position_noise=args.position_noise, shore_x=args.shore_x)
+                       settings=settings, progress=bar, position_noise=args.position_noise, shore_x=args.shore_x,
+                       waves=waves)
     if not args.json:
         print(f"{res['photos']} photos per folder ({', '.join(res['folders'])}), GSD {res['gsd']:.3f} m, "
               f"water at {res['water_level']:g}, n = {res['ior']:.4f}; written to {args.out}")

@@ -10,7 +10,9 @@ Writes into OUT::
     checkpoints.csv    check points on the seabed (sea_NNN) and the land (land_NNN): id,x,y,z
     positions.csv      name,x,y,z: the true camera centres plus Gaussian noise (position_noise m, seeded)
     calibration/cameras.txt   the true camera, COLMAP text (for ``sfm --calibration``)
-    survey.json        water level, refractive index, GSD, flight, terrain, render settings
+    survey.json        water level, refractive index, GSD, flight, terrain, render settings; with waves
+                       (amplitude > 0) ``waves``: amplitude, wavelength, seed, sun, the sinusoids and
+                       every photo's phases
 
 Rerunning the same command renders only the photos that are missing.
 """
@@ -31,7 +33,7 @@ from ..core.io_geotiff import write_geotiff
 from ..core.io_metashape import write_metashape_xml
 from ..core.progress import Progress, CancelCheck, check_cancel
 from .analytic import write_calibration, write_positions   # bpy-free, shared with the generator
-from .scene import PLAN_FIELDS_SINCE, FlightPlan, check_points, make_survey
+from .scene import PLAN_FIELDS_SINCE, FlightPlan, Waves, check_points, make_survey
 from .cycles import RenderSettings, render_survey
 
 DEFAULT_POSITION_NOISE = 0.02
@@ -52,11 +54,16 @@ def simulate(out: str, plan: FlightPlan, ior: float, dry: bool = False, also_dry
              land_height: float = 3.0, max_depth: float = 6.0, checkpoints: int = 40,
              settings: RenderSettings = RenderSettings(), progress: Progress | None = None,
              cancelled: CancelCheck | None = None, position_noise: float = DEFAULT_POSITION_NOISE,
-             shore_x: float | None = None) -> dict:
+             shore_x: float | None = None, waves: Waves | None = None) -> dict:
+    """Render the block into ``out`` (see the module docstring). ``waves`` with an amplitude above 0 renders
+    a wavy water surface (new phases per photo) with sun glint, recorded in survey.json's ``waves``."""
     if not (np.isfinite(position_noise) and position_noise >= 0):
         raise SettingsError(f"position noise {position_noise} must be a number of metres, 0 or more")
-    survey = make_survey(plan, ior, land_height, max_depth, shore_x)
+    survey = make_survey(plan, ior, land_height, max_depth, shore_x, waves)
     desc = survey.describe()
+    if "waves" in desc:     # the phases under the photos' file names
+        ext = ".jpg" if settings.jpeg_quality else ".png"
+        desc["waves"]["phases"] = {os.path.splitext(k)[0] + ext: v for k, v in desc["waves"]["phases"].items()}
     desc["render"] = asdict(settings)
     desc["photos_have_water"] = not dry
     desc["position_noise"] = position_noise
