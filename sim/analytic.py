@@ -145,7 +145,7 @@ class TerrainHit:
     dropped: below 1e-21 of their amplitude); its gradient analytically.
     """
 
-    def __init__(self, terrain, tol: float = 1e-7, iterations: int = 12):
+    def __init__(self, terrain, tol: float = 1e-9, iterations: int = 12):
         self.terrain, self.tol, self.iterations = terrain, tol, iterations
         t = terrain
         spread = sum(abs(b[2]) for b in t.bumps) + abs(t.ripple[0])
@@ -163,19 +163,20 @@ class TerrainHit:
                 near.append((bx, by, amp, sig))
         return near
 
-    def height_grad(self, x: NDArray, y: NDArray, bumps) -> tuple[NDArray, NDArray, NDArray]:
-        """H, dH/dx, dH/dy at (x, y) (the terrain's formula, the given bumps)."""
+    def height_grad(self, x: NDArray, y: NDArray, bumps, grad: bool = True) -> tuple[NDArray, NDArray, NDArray]:
+        """H, dH/dx, dH/dy at (x, y) (the terrain's formula, the given bumps); without ``grad`` H alone
+        (the gradients None)."""
         t = self.terrain
         span = t.x_deep - t.x_land
         s = np.clip((x - t.x_land) * (1.0 / span), 0.0, 1.0)
         drop = t.land_height + t.max_depth
-        one_s = 1.0 - s
-        gx = s * one_s
-        gx *= -drop * 6.0 / span                       # zero where s is clipped to 0 or 1
         z = (3.0 - 2.0 * s) * s * s
         z *= -drop
         z += t.water_level + t.land_height
-        gy = np.zeros_like(z)
+        if grad:
+            gx = s * (1.0 - s)
+            gx *= -drop * 6.0 / span                   # zero where s is clipped to 0 or 1
+            gy = np.zeros_like(z)
         for bx, by, amp, sig in bumps:
             ex, ey = x - bx, y - by
             e = ex * ex
@@ -184,45 +185,56 @@ class TerrainHit:
             np.exp(e, out=e)
             e *= amp
             z += e
-            e *= 1.0 / (sig * sig)
-            ex *= e
-            ey *= e
-            gx -= ex
-            gy -= ey
+            if grad:
+                e *= 1.0 / (sig * sig)
+                ex *= e
+                ey *= e
+                gx -= ex
+                gy -= ey
         a, wl, th = t.ripple
         if a:
             w = 2.0 * np.pi / wl
             ph = x * (w * np.cos(th)) + y * (w * np.sin(th))
-            z += a * np.sin(ph)
-            c = np.cos(ph)
-            gx += c * (a * w * np.cos(th))
-            gy += c * (a * w * np.sin(th))
-        return z, gx, gy
+            if grad:
+                c = np.cos(ph)
+                gx += c * (a * w * np.cos(th))
+                gy += c * (a * w * np.sin(th))
+            np.sin(ph, out=ph)
+            ph *= a
+            z += ph
+        return (z, gx, gy) if grad else (z, None, None)
 
-    def solve(self, o: NDArray, d: NDArray, t0: NDArray, t_lo: NDArray, t_hi: NDArray, bumps,
-              first: tuple[NDArray, NDArray, NDArray] | None = None) -> NDArray:
+    def solve(self, o: NDArray, d: NDArray, t0: NDArray, t_lo: NDArray, t_hi: NDArray, bumps) -> NDArray:
         """Ray parameters of the hits of rays o + t·d (N, 3) from ``t0``; [t_lo, t_hi] brackets the root
-        (f(t_lo) >= 0 >= f(t_hi)); ``first``: H and its gradient at ``t0`` when known. A ray is done when
-        its Newton step falls below ``tol`` (the error after it is of the order of the step squared);
-        rays not done after ``iterations`` steps, or off their bracket, are bisected. NaN where the
-        bracket holds no root."""
+        (f(t_lo) >= 0 >= f(t_hi)). One Newton step, then chord steps (the first step's slope kept: the
+        height alone is evaluated); a ray is done when its step falls below ``tol``, the error after it
+        then being the step times the slope's relative change over the distance moved (about 1e-13 m
+        from a start within centimetres). Rays not done after ``iterations`` steps, or off their
+        bracket, are bisected. NaN where the bracket holds no root."""
         t = t0.copy()
-        act = np.arange(len(t))
-        for k in range(self.iterations):
+        ox, oy, oz = o[:, 0], o[:, 1], o[:, 2]
+        dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+        h, gx, gy = self.height_grad(ox + t * dx, oy + t * dy, bumps)
+        slope = dz - gx * dx - gy * dy
+        step = (oz + t * dz - h) / slope
+        t -= step
+        act = np.flatnonzero(~(np.abs(step) <= self.tol))
+        for _ in range(self.iterations - 1):
             if act.size == 0:
                 break
-            oa, da, ta = o[act], d[act], t[act]
-            if k == 0 and first is not None:
-                h, gx, gy = first
+            if act.size > 0.5 * len(t):              # most rays still moving: work on whole arrays
+                h = self.height_grad(ox + t * dx, oy + t * dy, bumps, grad=False)[0]
+                step = (oz + t * dz - h) / slope
+                t -= step
+                act = np.flatnonzero(~(np.abs(step) <= self.tol))
             else:
-                h, gx, gy = self.height_grad(oa[:, 0] + ta * da[:, 0], oa[:, 1] + ta * da[:, 1], bumps)
-            f = oa[:, 2] + ta * da[:, 2] - h
-            step = f / (da[:, 2] - gx * da[:, 0] - gy * da[:, 1])
-            t[act] = ta - step
-            act = act[~(np.abs(step) <= self.tol)]
-        bad = np.zeros(len(t), bool)
+                ta, za = t[act], dz[act]
+                h = self.height_grad(ox[act] + ta * dx[act], oy[act] + ta * dy[act], bumps, grad=False)[0]
+                step = (oz[act] + ta * za - h) / slope[act]
+                t[act] = ta - step
+                act = act[~(np.abs(step) <= self.tol)]
+        bad = ~(t >= t_lo - 1e-9) | ~(t <= t_hi + 1e-9)
         bad[act] = True
-        bad |= ~(t >= t_lo - 1e-9) | ~(t <= t_hi + 1e-9)
         if bad.any():
             t[bad] = self._bisect(o[bad], d[bad], t_lo[bad], t_hi[bad], bumps)
         return t
@@ -232,7 +244,7 @@ class TerrainHit:
 
         def f(t):
             p = o + t[:, None] * d
-            return p[:, 2] - self.height_grad(p[:, 0], p[:, 1], bumps)[0]
+            return p[:, 2] - self.height_grad(p[:, 0], p[:, 1], bumps, grad=False)[0]
 
         ok = (f(lo) >= 0.0) & (f(hi) <= 0.0)
         for _ in range(200):
@@ -266,52 +278,52 @@ def _pixel_rays(camera: Camera, pose: Pose, u: NDArray[np.float64], v: NDArray[n
 
 def _trace(d: NDArray, centre: NDArray, hit: "TerrainHit", surface: Surface | None, ior: float,
            z_guess: NDArray | None = None) -> NDArray[np.float64]:
-    """Ground points (N, 3) of the rays ``centre + t·d``; ``z_guess``: heights near the hits to start from."""
-    n = len(d)
+    """Ground points (N, 3) of the rays ``centre + t·d``; ``z_guess``: heights near the hits to start from.
+
+    A ray is wet when the terrain lies below the surface where the ray crosses it: it goes on from there
+    refracted (``surface.refract``, the core's Snell); otherwise it meets land above the water straight."""
     c = np.broadcast_to(centre, d.shape)
     z_lo, z_hi = hit.z_range
     with np.errstate(divide="ignore", invalid="ignore"):
         t_top = np.maximum((z_hi - centre[2]) / d[:, 2], 0.0)
         t_bot = (z_lo - centre[2]) / d[:, 2]
-    if surface is None:
-        t_s, s = t_bot, c + t_bot[:, None] * d
-        crossed = np.zeros(n, bool)
-    else:
-        t_s, s = surface.intersect(c, d)
-        crossed = np.isfinite(t_s)
-    sx, sy = np.where(crossed, s[:, 0], c[:, 0]), np.where(crossed, s[:, 1], c[:, 1])
     # every ground point these rays can meet lies over the straight rays' span between the terrain's bounds
     # (a refracted ray bends towards the vertical): the bumps near it are all that count
     ends = [c + np.nan_to_num(t)[:, None] * d for t in (t_top, t_bot)]
     bumps = hit.bumps_near(np.concatenate([e[:, 0] for e in ends]), np.concatenate([e[:, 1] for e in ends]))
-    h_s, gx_s, gy_s = hit.height_grad(sx, sy, bumps)
-    wet = crossed & (h_s < s[:, 2])
-    out = np.full((n, 3), np.nan)
-    dry = ~wet & (d[:, 2] < 0.0)
-    if dry.any():
-        dd = d[dry]
-        # start where the ray reaches the guessed height, else the height under its surface crossing
-        z0 = np.where(crossed[dry], h_s[dry], hit.height_grad(c[dry, 0], c[dry, 1], bumps)[0])
-        if z_guess is not None:
-            z0 = np.where(np.isfinite(z_guess[dry]), z_guess[dry], z0)
-        t0 = np.clip((z0 - centre[2]) / dd[:, 2], t_top[dry], t_bot[dry])
-        hi = np.where(crossed[dry], np.minimum(t_s[dry], t_bot[dry]), t_bot[dry])
-        t = hit.solve(c[dry], dd, t0, t_top[dry], hi, bumps)
-        out[dry] = c[dry] + t[:, None] * dd
-    if wet.any():
-        sw = s[wet]
-        dw = surface.refract(d[wet], ior, at=sw)
-        ok = np.isfinite(dw[:, 2]) & (dw[:, 2] < 0.0)
-        sw, dw = sw[ok], dw[ok]
-        idx = np.flatnonzero(wet)[ok]
-        t_lo = np.zeros(len(sw))
-        t_hi = (z_lo - sw[:, 2]) / dw[:, 2]
-        if z_guess is None:
-            t = hit.solve(sw, dw, t_lo, t_lo, t_hi, bumps, first=(h_s[idx], gx_s[idx], gy_s[idx]))
-        else:
-            zg = np.where(np.isfinite(z_guess[idx]), z_guess[idx], h_s[idx])
-            t = hit.solve(sw, dw, np.clip((zg - sw[:, 2]) / dw[:, 2], 0.0, t_hi), t_lo, t_hi, bumps)
-        out[idx] = sw + t[:, None] * dw
+    down = d[:, 2] < 0.0
+    if surface is None:
+        o, dd = c, d
+        t_lo, t_hi = t_top, t_bot
+        z0 = hit.height_grad(c[:, 0], c[:, 1], bumps, grad=False)[0]
+    else:
+        t_s, s = surface.intersect(c, d)
+        crossed = np.isfinite(t_s)
+        s = np.where(crossed[:, None], s, c)
+        h_s = hit.height_grad(s[:, 0], s[:, 1], bumps, grad=False)[0]
+        wet = crossed & (h_s < s[:, 2])
+        with np.errstate(invalid="ignore"):
+            dw = surface.refract(np.where(wet[:, None], d, [0.0, 0.0, -1.0]), ior, at=s)
+            wet_ok = wet & np.isfinite(dw[:, 2]) & (dw[:, 2] < 0.0)
+        down = np.where(wet, wet_ok, down)
+        o = np.where(wet[:, None], s, c)
+        dd = np.where(wet[:, None], dw, d)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_lo = np.where(wet, 0.0, t_top)
+            t_hi = np.where(wet, (z_lo - s[:, 2]) / dd[:, 2], np.where(crossed, np.minimum(t_s, t_bot), t_bot))
+        z0 = h_s                        # where the ray reaches the height under its surface crossing
+    if z_guess is not None:
+        z0 = np.where(np.isfinite(z_guess), z_guess, z0)
+    out = np.full(d.shape, np.nan)
+    if not down.all():
+        o, dd, t_lo, t_hi, z0 = o[down], dd[down], t_lo[down], t_hi[down], z0[down]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = np.clip((z0 - o[:, 2]) / dd[:, 2], t_lo, t_hi)
+    t = hit.solve(o, dd, t0, t_lo, t_hi, bumps)
+    p = o + t[:, None] * dd
+    if down.all():
+        return p
+    out[down] = p
     return out
 
 
