@@ -22,7 +22,8 @@ noisy positions.csv as the datum; then the snell loop on the plain-SfM poses wit
 ``--reorient none``, ``ba`` and ``retriangulate``, beside the loop on the true poses.
 Each row gives the pose errors (rotation RMS in degrees, centre RMS in metres, against the
 true model) and the final seabed RMSE and mean error. The block ``coast60_sliver``
-has land only along one edge, so that the far strip's photos see no land.
+has land only along one edge, so that the far strip's photos see no land;
+``coast60_cross`` adds a cross strip at right angles to the others.
 
 Usage: python bench/accuracy.py [--work DIR] [--quick] [--iterations K] [--blocks NAME ...] [--poses true|sfm]
 """
@@ -61,9 +62,13 @@ BLOCKS = {
     "coast60_sliver": ["--height", "60", "--water-level", "0", "--format", "1000x750", "--strips", "3",
                        "--photos-per-strip", "6", "--seed", "13", "--max-depth", "6", "--land-height", "3",
                        "--shore-x", "-22"],
+    # The same coast with a cross strip along +x through the centre (photos at right angles to the others).
+    "coast60_cross": ["--height", "60", "--water-level", "0", "--format", "1000x750", "--strips", "3",
+                      "--photos-per-strip", "6", "--seed", "14", "--max-depth", "6", "--land-height", "3",
+                      "--cross-strip"],
 }
 QUICK = ["--format", "640x480"]
-SFM_BLOCKS = ("coast60", "coast60_sliver")
+SFM_BLOCKS = ("coast60", "coast60_sliver", "coast60_cross")
 
 
 def simulate(work: str, name: str, quick: bool, samples: int) -> str:
@@ -263,7 +268,7 @@ def main() -> None:
                     help="true: every method on the true poses; sfm: the loop on poses from plain SfM "
                          "(none, ba, retriangulate) beside the true poses, with pose errors")
     args = ap.parse_args()
-    blocks = args.blocks or (list(SFM_BLOCKS) if args.poses == "sfm" else [b for b in BLOCKS if b != "coast60_sliver"])
+    blocks = args.blocks or (list(SFM_BLOCKS) if args.poses == "sfm" else [b for b in BLOCKS if b not in SFM_BLOCKS[1:]])
     results = []
     for name in blocks:
         block = simulate(args.work, name, args.quick, args.samples)
