@@ -62,6 +62,11 @@ def same_run(old: dict, new: dict, defaults: dict) -> list[str]:
     for k in sorted(set(new) | set(old)):
         if k in ("cameras_digest", "match") and k not in old:
             continue                                   # older runs recorded no digest and no match settings
+        if k == "match" and isinstance(old.get(k), dict) and isinstance(new.get(k), dict):
+            # a matcher setting an older version did not have (mask_glint) is not held against its run
+            if any(old[k][m] != v for m, v in new[k].items() if m in old[k]):
+                diff.append(k)
+            continue
         if norm(k, new.get(k)) != norm(k, old.get(k, defaults.get(k))):
             diff.append(k)
     return diff
