@@ -276,7 +276,7 @@ class BATHYWARP_OT_fit_shoreline(bpy.types.Operator):
                                      "heights' when their Z are measured water levels")
             dsm = convert.load_raster(dsm_path, origin, convert.dsm_band(s, dsm_path))
             z = land_heights(dsm, shore).z
-        fit = fit_water_level(shore.xy, z, s.shore_model)
+        fit = fit_water_level(shore.xy, z, s.shore_model, ids=shore.ids)
         model = convert.water_fit_model(fit, shore, z, origin, dsm_path)
         # the fit stands: into the scene
         convert.residuals_to_object(context.scene, np.column_stack([shore.xy, z]), edges, fit.residuals,

@@ -91,7 +91,7 @@ def _run_water_level(args: argparse.Namespace) -> dict:
                          + ("the tin raster its grid only" if args.model == "tin" and args.out else "nothing"))
     else:
         z = land_heights(dsm, shore, args.land_step).z
-    fit = fit_water_level(shore.xy, z, args.model, args.threshold, seed=args.seed)
+    fit = fit_water_level(shore.xy, z, args.model, args.threshold, seed=args.seed, ids=shore.ids)
     res = {**fit.summary(), "ids": shore.ids, "heights_m": [float(v) for v in z], "points": len(shore),
            "heights_from": "measured" if shore.measured else "dsm", "shoreline": args.shoreline,
            "dsm": None if shore.measured else args.dsm, "origin": None if origin is None else origin.tolist(),

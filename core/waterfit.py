@@ -39,7 +39,8 @@ import io
 import itertools
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -453,13 +454,25 @@ class WaterFit:
         return _no_nan(out)
 
 
+#: Fewer shoreline samples than this give no check of each other: refused.
+MIN_SAMPLES = 3
+#: Samples of one water surface that spread about the fit by more than this (metres) were
+#: clicked or measured on something else: noted, naming the worst; more than half of them
+#: outside the threshold is refused.
+EXPECTED_RANGE = 1.0
+
+
 def fit_water_level(xy: ArrayLike, z: ArrayLike, model: str = "horizontal", threshold: float | None = None,
-                    floor: float = DEFAULT_THRESHOLD_FLOOR, seed: int = 0, draws: int = DEFAULT_DRAWS) -> WaterFit:
+                    floor: float = DEFAULT_THRESHOLD_FLOOR, seed: int = 0, draws: int = DEFAULT_DRAWS,
+                    ids: Sequence[str] | None = None, expected_range: float = EXPECTED_RANGE) -> WaterFit:
     """Fit ``model`` (one of :data:`MODELS`) to shoreline points (N, 2) with heights (N,), robustly.
 
     ``threshold`` (m) fixes the outlier threshold (``inf`` keeps every point); by default
     max(3 × the robust scale, ``floor``). ``seed`` makes RANSAC's draws repeatable. With
     fewer than p + 2 points (p: 1 horizontal, 3 tilted and tin) no outliers are sought.
+    Fewer than :data:`MIN_SAMPLES` samples are refused; samples spreading about the fit by
+    more than ``expected_range`` get a note naming the worst (``ids``, default their
+    1-based numbers), and a fit that leaves more than half of them out is refused naming them.
     """
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     z = np.asarray(z, dtype=np.float64).ravel()
@@ -473,15 +486,37 @@ def fit_water_level(xy: ArrayLike, z: ArrayLike, model: str = "horizontal", thre
         raise SettingsError(f"outlier threshold {threshold} must be a positive distance in metres (inf: keep all)")
     if not (np.isfinite(floor) and floor >= 0.0):
         raise SettingsError(f"threshold floor {floor} must be >= 0")
+    if z.size < MIN_SAMPLES:
+        raise SettingsError(f"a water surface needs at least {MIN_SAMPLES} shoreline samples to check each other; "
+                            f"got {z.size}")
     p = _PARAMS[model]
     need = "at least 1 point" if p == 1 else "at least 3 points not on one line"
     if z.size < p or (p == 3 and not _spread(xy)):
         raise SettingsError(f"the {model} model needs {need}; got {z.size} point(s)"
                             + (" on one line" if z.size >= p else "")
                             + ("; use --model horizontal, or add points off the line" if p == 3 else ""))
-    if model == "tin":
-        return _fit_tin(xy, z, threshold, floor)
-    return _fit_parametric(xy, z, model, threshold, floor, seed, draws)
+    fit = _fit_tin(xy, z, threshold, floor) if model == "tin" else \
+        _fit_parametric(xy, z, model, threshold, floor, seed, draws)
+    return _check_spread(fit, ids, expected_range)
+
+
+def _check_spread(fit: WaterFit, ids: Sequence[str] | None, expected_range: float) -> WaterFit:
+    """Refuse a fit that leaves most samples out; note samples spread beyond ``expected_range``."""
+    res = np.asarray(fit.residuals, np.float64)
+    names = [str(i) for i in ids] if ids is not None else [str(k + 1) for k in range(res.size)]
+    order = np.argsort(-np.abs(np.nan_to_num(res, nan=np.inf)))
+    worst = ", ".join(f"{names[k]} ({res[k]:+.3f} m)" for k in order[:5])
+    if 2 * fit.inlier_count < res.size:
+        raise SettingsError(f"the shoreline samples disagree: only {fit.inlier_count} of {res.size} lie within "
+                            f"{fit.threshold:.3f} m of the {fit.model} fit; the worst: {worst}; check the samples "
+                            "(clicked on the waterline? one water surface?)")
+    spread = float(np.nanmax(res) - np.nanmin(res)) if res.size else 0.0
+    if spread > expected_range:
+        note = (f"the samples spread over {spread:.2f} m about the fit, more than the {expected_range:g} m expected "
+                f"of one water surface; the worst: {worst}" + (" (left out as outliers)" if not fit.inliers.all()
+                                                                   else ""))
+        fit = replace(fit, notes=tuple(fit.notes) + (note,))
+    return fit
 
 
 def robust_scale(residuals: NDArray[np.float64], params: int) -> float:
@@ -609,7 +644,7 @@ def _scipy_spatial():
     try:
         import scipy.spatial as spatial
     except ImportError:
-        raise SettingsError("the tin model needs SciPy: pip install 'bathywarp[full]' (or pip install scipy), "
+        raise SettingsError("the tin model needs SciPy (pip install scipy), "
                             "or use --model horizontal or tilted") from None
     return spatial
 

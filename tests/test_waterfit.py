@@ -230,18 +230,32 @@ def test_fit_refusals_and_notes(monkeypatch):
     line = np.column_stack([np.arange(6.0), 2.0 * np.arange(6.0)])
     with pytest.raises(SettingsError, match="tin model needs at least 3 points not on one line; got 6 point"):
         fit_water_level(line, np.zeros(6), "tin")
-    with pytest.raises(SettingsError, match="tilted model needs at least 3 points"):
-        fit_water_level(line[:2], np.zeros(2), "tilted")
+    with pytest.raises(SettingsError, match="tilted model needs at least 3 points not on one line; got 3 point"):
+        fit_water_level(line[:3], np.zeros(3), "tilted")
     with pytest.raises(SettingsError, match="not one of horizontal, tilted, tin"):
         fit_water_level(line, np.zeros(6), "curved")
     with pytest.raises(SettingsError, match="threshold"):
         fit_water_level(line, np.zeros(6), threshold=-1.0)
-    few = fit_water_level(line[:2], [1.0, 1.2])
-    assert few.level == pytest.approx(1.1) and "too few to look for outliers" in few.notes[0]
-    one = fit_water_level(line[:1], [1.0])
-    assert one.level == 1.0 and np.isnan(one.level_sigma) and one.summary()["level_sigma_m"] is None
+    for n in (1, 2):                                     # fewer than 3 samples cannot check each other
+        with pytest.raises(SettingsError, match=f"at least 3 shoreline samples to check each other; got {n}"):
+            fit_water_level(line[:n], np.ones(n))
+    tri = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    few = fit_water_level(tri, [1.0, 1.1, 1.2], "tilted")
+    assert np.isnan(few.level_sigma) and "too few to look for outliers" in few.notes[0]
+    # samples spread over 3 m: a note naming the worst; most of them off the fit: refused, naming them
+    xy = np.random.default_rng(1).uniform(0, 50, (12, 2))
+    z = np.full(12, 0.5)
+    z[3] = 3.5
+    spread = fit_water_level(xy, z, ids=[f"p{k}" for k in range(12)])
+    assert spread.level == pytest.approx(0.5) and not spread.inliers[3]
+    assert any("spread over 3.00 m" in n and "p3 (+3.000 m)" in n for n in spread.notes), spread.notes
+    scattered = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 2.2, 3.5, 4.1, 5.3, 6.0, 7.7])
+    with pytest.raises(SettingsError, match=r"only \d+ of 12 lie within .* the worst: q11"):
+        fit_water_level(xy, scattered, threshold=0.1, ids=[f"q{k}" for k in range(12)])
+    loose = fit_water_level(xy, scattered, ids=[f"q{k}" for k in range(12)])   # its robust threshold takes them all
+    assert any("spread over" in n and "q11" in n for n in loose.notes), loose.notes
     monkeypatch.setitem(sys.modules, "scipy.spatial", None)
-    with pytest.raises(SettingsError, match=r"tin model needs SciPy: pip install 'bathywarp\[full\]'"):
+    with pytest.raises(SettingsError, match=r"tin model needs SciPy \(pip install scipy\)"):
         fit_water_level(np.random.default_rng(0).uniform(0, 1, (6, 2)), np.zeros(6), "tin")
 
 
