@@ -226,8 +226,7 @@ def _run_correct(args: argparse.Namespace) -> dict:
     from ..core.pipeline import CorrectionSettings, run_correction, validate
     from ..core.progress import ProgressBar
 
-    from ..core.adjust import read_positions
-    from ..core.reorient import default_reorient
+    from ..core.io_colmap import default_reorient
 
     check_water_flags(args)
     block = block_from(args)

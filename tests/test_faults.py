@@ -390,3 +390,22 @@ def test_outputs_go_nowhere_near_the_inputs_in_the_core_too(blk, tmp_path):
         run_correction(block, f"{blk}/photos/run", CorrectionSettings(0.0, 1.34, dsm_source="external"),
                        provisional_dsm=f"{blk}/truth.tif")
     assert not os.path.exists(f"{blk}/photos/run")
+
+
+def test_the_plain_loop_needs_no_scipy(blk, tmp_path):
+    """scipy is for the orientation only: correct (poses as given) and warp run with it hidden."""
+    import subprocess
+    import sys
+
+    hide = ("import sys\n"
+            "class _NoScipy:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name == 'scipy' or name.startswith('scipy.'):\n"
+            "            raise ImportError('scipy hidden by the test')\n"
+            "sys.meta_path.insert(0, _NoScipy())\n"
+            "from bathywarp.cli import main\n"
+            "sys.exit(main(sys.argv[1:]))\n")
+    for argv in (_correct(blk, str(tmp_path / "run")), _warp(blk, str(tmp_path / "w"))):
+        r = subprocess.run([sys.executable, "-c", hide, *argv], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr[-2000:]
+    assert os.path.isdir(tmp_path / "run" / "iter_01" / "images")
