@@ -39,6 +39,26 @@ def validate(block: Block, settings: CorrectionSettings, dsms: dict[str, str | N
     for flag, path in (dsms or {}).items():
         if path is not None and not os.path.isfile(path):
             raise InputError(path, f"{flag}: DSM file does not exist")
+    if settings.water_surface is not None:
+        check_surface_covers(settings.water_surface, block, settings.water_level)
+
+
+def check_surface_covers(surface, block: Block, level: float) -> None:
+    """Refuse a water surface with no height under some photos' footprints, naming those photos.
+
+    Each photo's footprint is sampled where its pixel grid meets the plane at ``level``;
+    a plane covers everything, a raster surface only where it has heights.
+    """
+    uncovered = []
+    for im in block.images:
+        cam = block.camera_of(im)
+        pts = ground_points(cam, im.pose, level, max(2, max(cam.width, cam.height) // 16))
+        if not np.isfinite(surface.height_at(pts[:, 0], pts[:, 1])).any():
+            uncovered.append(im.name)
+    if uncovered:
+        raise SettingsError(f"the water surface does not cover {len(uncovered)} of the {len(block.images)} photos: "
+                            + ", ".join(uncovered[:8]) + (" ..." if len(uncovered) > 8 else "")
+                            + "; extend it (a wider shoreline fit or raster), or leave those photos out")
 
 
 def check_block(block: Block, water_level: float | None, max_pixels: int = DEFAULT_MAX_PIXELS) -> None:

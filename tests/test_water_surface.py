@@ -277,3 +277,22 @@ def test_cli_water_surface_on_warp_and_refusals(tilted_block, run_cli, tmp_path)
     assert code == 2 and "horizontal water plane" in err
     code, _, err = run_cli("dsm", *base, "--refraction", "--out", str(tmp_path / "d.tif"))
     assert code == 2 and "--water-surface" in err
+
+
+def test_a_surface_that_misses_photos_names_them(tilted_block):
+    """validate: a raster water surface with no height under some photos' footprints names those photos."""
+    from bathywarp.core.checks import check_surface_covers, validate
+    from bathywarp.core.errors import SettingsError
+    from bathywarp.core.settings import CorrectionSettings
+
+    wet, truth, plane, _ = tilted_block
+    xs = wet.centres[:, 0]
+    cut = float(np.median(xs))
+    grid = _grid(plane.height_at, half=200.0, cell=2.0)
+    gx, _ = np.meshgrid(grid.x_centres(), grid.y_centres())
+    half = RasterWaterSurface(grid.with_data(np.where(gx < cut - 60.0, grid.data, np.nan)))  # only far to -x
+    check_surface_covers(RasterWaterSurface(grid), wet, 0.4)                  # the whole raster covers all
+    missed = sorted(im.name for im, x in zip(wet.images, xs) if x >= cut)
+    with pytest.raises(SettingsError, match="does not cover") as err:
+        validate(wet, CorrectionSettings(0.4, N, water_surface=half))
+    assert all(name in str(err.value) for name in missed), (missed, str(err.value))
