@@ -59,6 +59,7 @@ def add_warp(sub: argparse._SubParsersAction) -> None:
 
 def _run_warp(args: argparse.Namespace) -> dict:
     from ..core.photowarp import WarpSettings, warp_block
+    from ..core.checks import crs_note
     from ..core.pipeline import check_block, check_overlap, check_threads
     from ..core.progress import ProgressBar
     from ..core.raycast import RaycastGrid
@@ -80,6 +81,9 @@ def _run_warp(args: argparse.Namespace) -> dict:
     check_out(args, block, args.out)
     dsm = load_dsm_for(args.dsm, args, block.origin)
     check_overlap(dsm, block, args.dsm)
+    note = crs_note(dsm, block)
+    if note and not args.json:
+        print(f"{PROG} warp: note: {note}", file=sys.stderr)
     with FolderLock(args.out):
         stats = warp_block(block, RaycastGrid(dsm), surface, n, args.out, os.path.join(args.out, ".bathywarp"),
                            settings, threads=args.threads, progress=None if args.json else ProgressBar("warp"))

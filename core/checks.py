@@ -6,6 +6,7 @@ reads nothing large and writes nothing.
 from __future__ import annotations
 
 import os
+import re
 
 import numpy as np
 
@@ -70,8 +71,35 @@ def check_block(block: Block, water_level: float | None, max_pixels: int = DEFAU
         WaterSurface.horizontal(water_level).check_cameras_above(block.centres, block.names)
 
 
+def check_same_crs(raster: Raster, block: Block, path: str) -> None:
+    """Refuse a DSM whose EPSG code differs from the cameras' (horizontal parts compared; rasters are not
+    reprojected), naming both; CRSs without an EPSG code are not compared."""
+    def horizontal(crs) -> int | None:
+        if not crs:
+            return None
+        text = str(crs)
+        head = re.fullmatch(r"\s*EPSG\s*:\s*(\d+)\s*\+\s*\d+\s*", text, flags=re.IGNORECASE)
+        if head:
+            return int(head.group(1))
+        try:
+            from .crs import epsg_of
+        except ImportError:  # pragma: no cover
+            return None
+        try:
+            return epsg_of(text)
+        except Exception:  # noqa: BLE001 - an unreadable CRS text is not compared
+            return None
+    a, b = horizontal(raster.crs), horizontal(block.crs)
+    if a is not None and b is not None and a != b:
+        raise InputError(path, f"the DSM is in EPSG:{a} but the cameras in EPSG:{b}: rasters are not reprojected; "
+                         f"reproject the DSM (e.g. gdalwarp -t_srs EPSG:{b}), or for a georeferenced Metashape or "
+                         f"ODM block work in the DSM's CRS (--crs EPSG:{a})")
+
+
 def check_overlap(raster: Raster, block: Block, path: str) -> float:
-    """Refuse a DSM with no valid cell under the photos; returns the share of footprint samples it covers."""
+    """Refuse a DSM in another CRS than the cameras (:func:`check_same_crs`) or with no valid cell under the
+    photos; returns the share of footprint samples it covers."""
+    check_same_crs(raster, block, path)
     z = float(np.nanmedian(raster.data)) if raster.valid.any() else 0.0
     pts = np.concatenate([ground_points(block.camera_of(im), im.pose, z, max(2, max(block.camera_of(im).width,
                           block.camera_of(im).height) // 16)) for im in block.images])
@@ -79,8 +107,22 @@ def check_overlap(raster: Raster, block: Block, path: str) -> float:
     if share == 0.0:
         x0, x1, y0, y1 = raster.extent
         bx0, bx1, by0, by1 = footprint_extent(block, z, margin=0.0)
-        raise InputError(path, f"the DSM does not overlap the photos' footprints: no valid cell of its "
+        size = max(bx1 - bx0, by1 - by0)
+        gap = max(bx0 - x1, x0 - bx1, by0 - y1, y0 - by1)
+        crs = f"the DSM in {raster.crs or 'no CRS'}, the cameras in {block.crs or 'no CRS'}"
+        far = f"{gap:,.0f} m apart, more than the block's size ({size:,.0f} m): " if gap > size else ""
+        raise InputError(path, f"the DSM does not overlap the photos' footprints: {far}no valid cell of its "
                          f"{x0:.1f}..{x1:.1f} x {y0:.1f}..{y1:.1f} lies under the photos' {bx0:.1f}..{bx1:.1f} x "
-                         f"{by0:.1f}..{by1:.1f} (block frame); another coordinate system, or the block's origin "
-                         "not applied?")
+                         f"{by0:.1f}..{by1:.1f} (block frame; {crs}); another coordinate system, or the block's "
+                         "origin not applied?")
     return share
+
+
+def crs_note(raster: Raster, block: Block, what: str = "the DSM") -> str | None:
+    """A note when one of the DSM and the cameras names a CRS and the other does not (they are then
+    assumed to share it; :func:`check_overlap` checks that they at least overlap)."""
+    if bool(raster.crs) == bool(block.crs):
+        return None
+    has, lacks = ((what, "the cameras") if raster.crs else ("the cameras", what))
+    named = raster.crs or block.crs
+    return f"{has} name{'s' if has == what else ''} {named} and {lacks} no CRS: taken to be the same"

@@ -26,7 +26,7 @@ import numpy as np
 from .accuracy import compare_surfaces
 from .atomic import atomic_path, read_json, write_json
 from .block import Block, BlockImage
-from .checks import check_block, check_overlap, validate
+from .checks import check_block, check_overlap, crs_note, validate
 from .convergence import best_iteration, divergence, surface_change
 from .dsm import build_dsm, estimate_z_range
 from .errors import InputError
@@ -292,6 +292,9 @@ def _provisional(run: _Run, provisional_dsm: Raster | None) -> Raster:
             raise InputError(dsm0.source or run.block.source, "the provisional DSM has no valid cell: "
                              "nothing was written; give --dsm, or check the photos and --z-range")
         check_overlap(dsm0, run.block, dsm0.source or f.dsm(0))
+        note = crs_note(dsm0, run.block, "the provisional DSM")
+        if note:
+            run.report["notes"].append(note)
         os.makedirs(f.iteration(0), exist_ok=True)
         _save_dsm(dsm0, run.block, f.dsm(0))
         write_json(f.stats(0), {"iteration": 0, **source, "valid_share": float(dsm0.valid.mean()),

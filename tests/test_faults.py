@@ -409,3 +409,24 @@ def test_the_plain_loop_needs_no_scipy(blk, tmp_path):
         r = subprocess.run([sys.executable, "-c", hide, *argv], capture_output=True, text=True)
         assert r.returncode == 0, r.stderr[-2000:]
     assert os.path.isdir(tmp_path / "run" / "iter_01" / "images")
+
+
+def test_dsm_and_cameras_in_different_crss(blk, tmp_path, run_cli):
+    """A DSM in another EPSG code than the cameras is refused naming both; one without a CRS gets a note."""
+    import shutil
+
+    from bathywarp.core.io_geotiff import write_geotiff as write
+    from bathywarp.core.loaders import load_dsm
+
+    model = tmp_path / "georef"
+    shutil.copytree(f"{blk}/colmap", model)
+    (model / "bathywarp_georef.json").write_text(json.dumps({"origin": [0, 0, 0], "crs": "EPSG:32633"}))
+    truth = load_dsm(f"{blk}/truth.tif")
+    from dataclasses import replace
+
+    write(replace(truth, crs="EPSG:32634"), str(tmp_path / "utm34.tif"))
+    args = ["--images", f"{blk}/photos", "--cameras", str(model), "--water-level", "0", "--ior", "1.34"]
+    code, _, err = run_cli("warp", *args, "--dsm", str(tmp_path / "utm34.tif"), "--out", str(tmp_path / "w"))
+    assert code == 2 and "EPSG:32634" in err and "EPSG:32633" in err and "--crs EPSG:32634" in err, err
+    code, _, err = run_cli("warp", *args, "--dsm", f"{blk}/truth.tif", "--out", str(tmp_path / "w2"))
+    assert code == 0 and "the cameras name EPSG:32633 and the DSM no CRS" in err, err
