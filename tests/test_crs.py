@@ -401,3 +401,25 @@ def test_cli_block_takes_crs_and_the_dsm_geotiffs(tmp_path, truth):
     assert block_from(ns(crs=None, dsm=dsm)).crs == "EPSG:32634"
     assert block_from(ns(crs="EPSG:3765", dsm=dsm)).crs == "EPSG:3765"
     assert block_from(ns(crs=None, dsm=None)).crs == "EPSG:32633"
+
+
+def test_ecef_heights_and_distances_against_pyproj(tmp_path, truth):
+    """Issue 10's targets: centres in the working frame have pyproj's ECEF->geodetic heights to 1 cm, and
+    distances between cameras equal the ECEF distances times the projection's scale factor."""
+    block = load_cameras(metashape_xml(tmp_path / "cameras.xml", truth, WKT["wgs84"], 2))
+    names = [f"DJI_{i:04d}" for i in range(12)]
+    got = np.array([block.image(n).pose.centre for n in names]) + block.origin
+    ecef, _ = truth.ecef()
+    geodetic = pyproj.Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True).transform(*ecef.T)
+    assert np.max(np.abs(got[:, 2] - np.asarray(geodetic[2]))) < 0.01          # heights: ellipsoidal, to 1 cm
+    k = np.array([pyproj.Proj("EPSG:32633").get_factors(lo, la).meridional_scale for lo, la in truth.lonlat])
+    for i in range(12):
+        for j in range(i + 1, 12):
+            d_ecef = np.linalg.norm(ecef[i] - ecef[j])
+            dz = got[i, 2] - got[j, 2]
+            horizontal = np.hypot(*(got[i, :2] - got[j, :2]))
+            # grid distance = scale factor x the distance on the ellipsoid: the cameras' horizontal distance
+            # reduced from their height h to the ellipsoid by R / (R + h); heights are not scaled
+            h = 0.5 * (got[i, 2] + got[j, 2])
+            on_ellipsoid = np.sqrt(max(d_ecef ** 2 - dz ** 2, 0.0)) * 6_371_000.0 / (6_371_000.0 + h)
+            assert horizontal == pytest.approx(on_ellipsoid * 0.5 * (k[i] + k[j]), rel=2e-6), (i, j)
