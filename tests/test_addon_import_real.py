@@ -14,8 +14,8 @@ import pytest
 from tests.test_addon import run_blender_python
 from tests.test_addon_operators import PRELUDE
 
-GEOTIFF = os.path.join(os.path.dirname(__file__), "data", "geotiff")
-ODM = os.path.join(os.path.dirname(__file__), "data", "opensfm", "odm_aukerman")
+GEOTIFF = os.path.join(os.path.dirname(__file__), "data", "real", "geotiff")
+ODM = os.path.join(os.path.dirname(__file__), "data", "real", "opensfm", "odm_aukerman")
 
 #: ``panel(cls)``: the labels a panel draws (also used by test_addon_water).
 RECORDER = """

@@ -1,6 +1,6 @@
 """Check point and GCP files that say what their columns are: headers, layouts, gcp_list.
 
-The OpenDroneMap files in tests/data/checkpoints/ are real (see its README); the Emlid,
+The OpenDroneMap files in tests/data/real/checkpoints/ are real (see its README); the Emlid,
 Metashape and surveying-software examples below are written here after those programs'
 exports (column names as they write them, values made up), no licensed public example
 having been found.
@@ -15,7 +15,7 @@ import pytest
 from bathywarp.core.checkpoints import CheckPoints, read_checkpoints
 from bathywarp.core.errors import InputError, SettingsError
 
-DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "checkpoints")
+DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "real", "checkpoints")
 
 # Emlid Flow's "CSV" export of a Reach RS2+ survey (the header as Emlid Flow writes it).
 EMLID = (

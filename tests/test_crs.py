@@ -21,7 +21,7 @@ from bathywarp.core import crs  # noqa: E402
 from bathywarp.core.errors import InputError, SettingsError  # noqa: E402
 from bathywarp.core.loaders import load_cameras  # noqa: E402
 
-DATA = os.path.join(os.path.dirname(__file__), "data", "metashape")
+DATA = os.path.join(os.path.dirname(__file__), "data", "real", "metashape")
 _WGS84 = ('GEOGCS["WGS 84",DATUM["World Geodetic System 1984",SPHEROID["WGS 84",6378137,298.257223563,'
           'AUTHORITY["EPSG","7030"]],TOWGS84[0,0,0,0,0,0,0],AUTHORITY["EPSG","6326"]],PRIMEM["Greenwich",0,'
           'AUTHORITY["EPSG","8901"]],UNIT["degree",0.01745329251994328,AUTHORITY["EPSG","9102"]],'

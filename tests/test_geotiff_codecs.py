@@ -1,6 +1,6 @@
 """GeoTIFFs from other projects: compressions, predictors, tiles, BigTIFF, COGs, nodata, orientation, bands.
 
-The files in tests/data/geotiff/ are real, copied byte for byte from rasterio, rio-tiler,
+The files in tests/data/real/geotiff/ are real, copied byte for byte from rasterio, rio-tiler,
 cogeotiff (blacha), georust/geotiff and imageio-ext (see its README for sources and licences).
 ``GDAL`` below is what GDAL 3.10.3 (through rasterio 1.4.4, which is not a dependency of
 Bathywarp) read from each of them, turned into the Raster convention (north-up, rows run
@@ -23,7 +23,7 @@ from bathywarp.core.io_geotiff import read_geotiff, write_geotiff
 from bathywarp.core.loaders import load_dsm
 from bathywarp.core.raster import Raster
 
-DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "geotiff")
+DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "real", "geotiff")
 NAN = math.nan
 UTM21 = (688054.25, 5683177.364485981, 7874.0, 8120.76923076923)
 

@@ -16,7 +16,7 @@ from bathywarp.core.io_asciigrid import write_ascii_grid
 from bathywarp.core.io_colmap import write_colmap
 from bathywarp.core.raster import Raster
 
-DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
+DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "real")
 COMMON = {"kind", "format", "crs", "notes"}
 
 

@@ -5,7 +5,7 @@ documentation writes them (normalised image coordinates: origin at the image cen
 max(w, h)), written out here; the poses by a synthetic block made the way OpenSfM stores one
 (true poses in WGS 84 / UTM 33N with ellipsoidal heights, centres to ECEF by pyproj, then to
 east-north-up at a reference; rotations by the analytic local frame turned by the meridian
-convergence PROJ reports), and a real ODM project (tests/data/opensfm/README.md) whose
+convergence PROJ reports), and a real ODM project (tests/data/real/opensfm/README.md) whose
 topocentric poses are compared with ODM's own projected copy.
 """
 import json
@@ -23,7 +23,7 @@ from bathywarp.core.errors import InputError  # noqa: E402
 from bathywarp.core.io_opensfm import camera_from_opensfm, read_opensfm, rotation_from_axis_angle  # noqa: E402
 from bathywarp.core.loaders import load_cameras  # noqa: E402
 
-DATA = os.path.join(os.path.dirname(__file__), "data", "opensfm")
+DATA = os.path.join(os.path.dirname(__file__), "data", "real", "opensfm")
 ODM = os.path.join(DATA, "odm_aukerman")
 UTM17_OFFSET = np.array([437036.0, 4572789.0, 0.0])   # odm_georeferencing/coords.txt
 
