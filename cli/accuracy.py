@@ -47,7 +47,7 @@ def _run_calibrate(args: argparse.Namespace) -> dict:
     import numpy as np
 
     from ..core.cf import cross_validate, depth_bands, fit_factor, pair_depths, rmse_by_training_size, write_corrected
-    from ..core.checkpoints import read_checkpoints
+    from ..core.checkpoints import in_crs, read_checkpoints
     from ..core.evaluate import error_stats
 
     origin = np.array(args.origin) if args.origin else None
@@ -55,7 +55,7 @@ def _run_calibrate(args: argparse.Namespace) -> dict:
         check_out(args, None, args.apply, "--apply")
         check_out(args, None, os.path.splitext(args.apply)[0] + "_depth.tif", "--apply")
     dsm = load_dsm_for(args.dsm, args, origin)
-    cps = read_checkpoints(args.checkpoints, origin, args.layout)
+    cps = in_crs(read_checkpoints(args.checkpoints, origin, args.layout), dsm.crs, origin, args.checkpoints)
     say_notes(args, cps.notes)
     zw = args.water_level - (origin[2] if origin is not None else 0.0)
     pairs = pair_depths(cps.ids, cps.xyz, dsm, zw, args.depths_positive, args.checkpoints)
@@ -172,13 +172,14 @@ def add_compare(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_compare(args: argparse.Namespace) -> dict:
-    from ..core.checkpoints import read_checkpoints
+    from ..core.checkpoints import in_crs, read_checkpoints
     from ..core.compare import compare_methods
     from ..core.progress import ProgressBar
 
     block = block_from(args)
     check_out(args, block, args.out)
-    cps = read_checkpoints(args.checkpoints, block.origin, args.layout) if args.checkpoints else None
+    cps = in_crs(read_checkpoints(args.checkpoints, block.origin, args.layout), block.crs, block.origin,
+                 args.checkpoints) if args.checkpoints else None
     say_notes(args, cps.notes if cps else [])
     ref = load_dsm_for(args.reference, args, block.origin) if args.reference else None
     res = compare_methods(block, args.out, args.water_level, ior_from(args), cps, ref, args.iterations,

@@ -62,6 +62,29 @@ class CheckPoints:
         return len(self.ids)
 
 
+def in_crs(points: CheckPoints, target: str | None, origin: NDArray[np.float64] | None = None,
+           path: str | None = None) -> CheckPoints:
+    """``points`` reprojected into ``target`` when their file names another CRS (points reproject
+    exactly enough; pyproj, :mod:`.crs`); as they are when either CRS is unknown or both agree.
+
+    ``origin``: the local frame's origin, added before and subtracted after.
+    """
+    if not points.crs or not target:
+        return points
+    from .crs import epsg_of, parse_crs, transform_points
+
+    try:
+        src, dst = parse_crs(points.crs), parse_crs(target)
+    except SettingsError as exc:
+        raise InputError(path, f"the check points' CRS {points.crs!r} cannot be read ({exc})") from None
+    if src == dst or (epsg_of(points.crs) is not None and epsg_of(points.crs) == epsg_of(target)):
+        return points
+    o = np.zeros(3) if origin is None else np.asarray(origin, np.float64)
+    xyz = transform_points(points.xyz + o, src, dst) - o
+    note = f"check points reprojected from {src.name} to {dst.name} (pyproj)"
+    return CheckPoints(points.ids, xyz, tuple(points.notes) + (note,), target)
+
+
 def write_checkpoints(path: str | os.PathLike[str], rows: list[tuple[str, float, float, float]],
                       origin: NDArray[np.float64] | None = None) -> None:
     """Write ``id,x,y,z`` with a header; ``origin`` is added (back to the CRS)."""

@@ -5,7 +5,7 @@ import os
 
 import numpy as np
 
-from .checkpoints import read_checkpoints
+from .checkpoints import in_crs, read_checkpoints
 from .errors import InputError, SettingsError
 from .evaluate import against_cloud, against_raster, at_checkpoints
 from .io_geotiff import epsg_of
@@ -54,7 +54,10 @@ def evaluate_all(dsms: list[str], run: str | None, checkpoints: str | None, refe
         rasters[name] = dsm
         r: dict = {"path": path}
         if cps is not None:
-            r["checkpoints"] = at_checkpoints(dsm, cps.ids, cps.xyz, water_level)
+            here = in_crs(cps, dsm.crs, path=checkpoints)
+            if here is not cps and here.notes[-1] not in res["notes"]:
+                res["notes"].append(here.notes[-1])
+            r["checkpoints"] = at_checkpoints(dsm, here.ids, here.xyz, water_level)
         if ref is not None:
             _check_crs(dsm, ref, "the reference raster", reference, allow_crs_mismatch)
             r["raster"] = against_raster(dsm, ref, water_level)

@@ -173,3 +173,37 @@ def test_odm_gcp_list_grouped_by_coordinates(tmp_path):
 def test_api_kept():
     cp = CheckPoints(["a"], np.zeros((1, 3)))
     assert cp.notes == () and cp.crs is None and len(cp) == 1
+
+
+def test_points_in_another_crs_are_reprojected_onto_the_dsm(tmp_path):
+    """gcp points stated in UTM 34N evaluated on a DSM in UTM 33N: reprojected by pyproj, errors ~ 0."""
+    import pyproj
+
+    from bathywarp.core.checkpoints import in_crs
+    from bathywarp.core.evaluation_report import evaluate_all
+    from bathywarp.core.io_geotiff import write_geotiff
+    from bathywarp.core.raster import Raster
+
+    x0, y0 = 700_000.0, 4_800_000.0                          # UTM 33N, near the 34N edge
+    n = 200
+    xs = x0 + (np.arange(n) + 0.5)
+    ys = y0 - (np.arange(n) + 0.5)
+    gx, gy = np.meshgrid(xs, ys)
+    plane = lambda x, y: -3.0 + 0.01 * (x - x0) + 0.02 * (y0 - y)  # noqa: E731
+    write_geotiff(Raster(plane(gx, gy), x0, y0, 1.0, 1.0, crs="EPSG:32633"), str(tmp_path / "dsm.tif"))
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([x0 + rng.uniform(20, 180, 12), y0 - rng.uniform(20, 180, 12)])
+    e34, n34 = pyproj.Transformer.from_crs(32633, 32634, always_xy=True).transform(pts[:, 0], pts[:, 1])
+    lines = ["EPSG:32634"] + [f"g{k} {e:.4f} {nn:.4f} {plane(*p):.4f}" for k, (e, nn, p) in
+                              enumerate(zip(e34, n34, pts))]
+    (tmp_path / "gcp_list.txt").write_text("\n".join(lines) + "\n")
+    cps = read_checkpoints(tmp_path / "gcp_list.txt")
+    assert cps.crs and np.allclose(in_crs(cps, "EPSG:32633").xyz[:, :2], pts, atol=1e-3)
+    assert in_crs(cps, "EPSG:32634") is cps and in_crs(cps, None) is cps
+    res = evaluate_all([str(tmp_path / "dsm.tif")], None, str(tmp_path / "gcp_list.txt"), None, None, 0.0, None)
+    cp = next(iter(res["dsms"].values()))["checkpoints"]
+    assert not cp["outside"] and any("reprojected" in note for note in res["notes"])
+    assert cp["seabed"]["n"] + cp["land"]["n"] == 12                        # every point found on the DSM
+    assert max(cp["seabed"]["rmse"], cp["land"]["rmse"]) < 2e-3              # at the right place
+    unprojected = evaluate_all([str(tmp_path / "dsm.tif")], None, None, str(tmp_path / "dsm.tif"), None, 0.0, None)
+    assert unprojected["notes"] == []
