@@ -9,8 +9,8 @@ import sys
 from ..core.errors import BathywarpError
 from ..core.settings import DEFAULTS as D
 from ..core.settings import MODES, REORIENT_MODES
-from .flags import (Formatter, add_block_flags, add_limits, add_matching, add_water, block_from, check_out, ior_from,
-                    load_dsm_for, check_water_flags, water_from, wrap)
+from .flags import (Formatter, add_block_flags, add_cluster, add_limits, add_matching, add_water, block_from, check_out,
+                    check_cluster_flags, cluster_from, ior_from, load_dsm_for, check_water_flags, water_from, wrap)
 
 PROG = "bathywarp"
 
@@ -50,6 +50,7 @@ def add_warp(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--jpeg-quality", type=int, default=D["jpeg_quality"], metavar="Q",
                    help=f"quality of warped JPEGs (default {D['jpeg_quality']})")
     p.add_argument("--threads", type=int, metavar="N", help="photos warped at once (default: up to 4)")
+    add_cluster(p)
     add_limits(p)
     p.add_argument("--out", required=True, metavar="DIR",
                    help="folder for the warped photos (created; never the photos folder or inside it)")
@@ -69,6 +70,7 @@ def _run_warp(args: argparse.Namespace) -> dict:
     settings = WarpSettings(args.mode, args.step, args.jpeg_quality)
     settings.check()                              # before the cameras are read
     check_threads(args.threads)
+    check_cluster_flags(args)
     n = ior_from(args)
     if args.water_level is not None:
         WaterSurface.horizontal(args.water_level)   # a bad level refused before the cameras are read
@@ -84,9 +86,10 @@ def _run_warp(args: argparse.Namespace) -> dict:
     note = crs_note(dsm, block)
     if note and not args.json:
         print(f"{PROG} warp: note: {note}", file=sys.stderr)
-    with FolderLock(args.out):
+    with FolderLock(args.out), cluster_from(args) as executor:
         stats = warp_block(block, RaycastGrid(dsm), surface, n, args.out, os.path.join(args.out, ".bathywarp"),
-                           settings, threads=args.threads, progress=None if args.json else ProgressBar("warp"))
+                           settings, threads=args.threads, progress=None if args.json else ProgressBar("warp"),
+                           executor=executor)
     no_dsm = sum(s["no_dsm"] for s in stats)
     if not args.json:
         moved = sum(1 for s in stats if not s["copied"])
@@ -118,6 +121,7 @@ def add_dsm(sub: argparse._SubParsersAction) -> None:
     add_block_flags(p, dsm=None)
     p.add_argument("--out", required=True, metavar="FILE", help="output GeoTIFF")
     add_matching(p)
+    add_cluster(p)
     p.add_argument("--refraction", action="store_true",
                    help="triangulate with refracted rays (needs --water-level or --water-surface, and n)")
     add_water(p, required=False, surface=True)
@@ -134,6 +138,7 @@ def _run_dsm(args: argparse.Namespace) -> dict:
     from ..core.pipeline import check_block, check_threads
 
     check_threads(args.threads)
+    check_cluster_flags(args)
     if args.cell is not None and not args.cell > 0:
         raise BathywarpError(f"--cell {args.cell} must be a positive number of metres")
     if args.refraction and not check_water_flags(args, needed=False):
@@ -146,8 +151,10 @@ def _run_dsm(args: argparse.Namespace) -> dict:
         n = ior_from(args)
         surface = water_from(args, block)
         surface.check_cameras_above(block.centres, block.names)
-    res = build_dsm(block, cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None, surface=surface,
-                    ior=n, threads=args.threads, progress=None if args.json else ProgressBar("match"))
+    with cluster_from(args) as executor:
+        res = build_dsm(block, cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None,
+                        surface=surface, ior=n, threads=args.threads,
+                        progress=None if args.json else ProgressBar("match"), executor=executor)
     o = block.origin
     write_geotiff(res.raster.shifted(o[0], o[1], o[2]), args.out)
     st = asdict(res.stats())
@@ -221,6 +228,7 @@ def add_correct(sub: argparse._SubParsersAction) -> None:
                    help="run every iteration even when the loop diverges (the submerged change grows twice in a "
                         "row, or the DSM loses half its cells); by default it stops and keeps the best iteration")
     add_matching(p)
+    add_cluster(p)
     p.add_argument("--out", required=True, metavar="DIR", help="run folder (created; rerun to resume)")
     p.add_argument("--json", action="store_true", help="print the report as JSON on the last line")
     p.set_defaults(func=_run_correct)
@@ -233,6 +241,7 @@ def _run_correct(args: argparse.Namespace) -> dict:
     from ..core.io_colmap import default_reorient
 
     check_water_flags(args)
+    check_cluster_flags(args)
     block = block_from(args)
     surface = water_from(args, block)
     level, other = _level_of(surface, block)
@@ -256,9 +265,11 @@ def _run_correct(args: argparse.Namespace) -> dict:
         positions = read_positions(args.positions)
     reference, provisional, resume_with = (load_dsm_for(p, args, block.origin) if p else None
                                            for p in (args.reference, args.dsm, args.resume_with))
-    rep = run_correction(block, args.out, settings, provisional_dsm=provisional, resume_with=resume_with,
-                         reference=reference, progress=None if args.json else ProgressBar("correct"),
-                         max_pixels=args.max_pixels, max_cells=args.max_cells, positions=positions)
+    with cluster_from(args) as executor:
+        rep = run_correction(block, args.out, settings, provisional_dsm=provisional, resume_with=resume_with,
+                             reference=reference, progress=None if args.json else ProgressBar("correct"),
+                             max_pixels=args.max_pixels, max_cells=args.max_cells, positions=positions,
+                             executor=executor)
     if not args.json:
         if rep.get("reorient"):
             print(_reoriented_line(rep["reorient"]))

@@ -130,6 +130,36 @@ def add_matching(p: argparse.ArgumentParser) -> None:
     add_limits(p)
 
 
+def add_cluster(p: argparse.ArgumentParser) -> None:
+    """--scheduler ADDRESS or --workers N: the photos warped and the pairs matched on Dask (optional extra)."""
+    g = p.add_argument_group("cluster (optional: pip install 'bathywarp[dask]')")
+    x = g.add_mutually_exclusive_group()
+    x.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the per-photo warp and per-pair matching on a running Dask scheduler "
+                        "(tcp://host:8786; workers started with 'dask worker ADDRESS --nthreads 1'); the photos and "
+                        "--out must be on storage every worker sees under the same paths")
+    x.add_argument("--workers", type=int, metavar="N",
+                   help="run them on a local Dask cluster of N single-threaded worker processes, started and "
+                        "closed by Bathywarp (instead of --threads)")
+
+
+def check_cluster_flags(args: argparse.Namespace) -> None:
+    """Refuse --scheduler/--workers without Dask, with --threads, or a bad count (before anything is read)."""
+    from ..core.cluster import check_cluster
+
+    scheduler, workers = getattr(args, "scheduler", None), getattr(args, "workers", None)
+    if (scheduler is not None or workers is not None) and getattr(args, "threads", None) is not None:
+        raise BathywarpError("--threads is for the embedded run: give it or --scheduler/--workers, not both")
+    check_cluster(scheduler, workers, "--scheduler" if scheduler is not None else "--workers")
+
+
+def cluster_from(args: argparse.Namespace):
+    """A context manager: the executor of --scheduler/--workers (None: embedded threads)."""
+    from ..core.cluster import open_cluster
+
+    return open_cluster(getattr(args, "scheduler", None), getattr(args, "workers", None))
+
+
 def block_from(args: argparse.Namespace):
     """The block of --cameras on --images, a georeferenced Metashape XML in the working CRS (--crs, else the
     --dsm GeoTIFF's, ...)."""

@@ -11,7 +11,7 @@ import os
 import threading
 import time
 from collections import OrderedDict
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .block import Block
+from .cluster import local, share
 from .camera import backproject, ground_points
 from .errors import InputError, SettingsError
 from .glint import glint_mask, masked_share
@@ -176,8 +177,12 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
 def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = None,
               z_range: tuple[float, float] | None = None, surface: Surface | None = None,
               ior: float | None = None, settings: MatchSettings = MatchSettings(), threads: int | None = None,
-              progress: Progress | None = None, cancelled: CancelCheck | None = None) -> DsmResult:
-    """Dense DSM of the block's photos (``block`` must have photo paths). See the module docstring."""
+              progress: Progress | None = None, cancelled: CancelCheck | None = None,
+              executor: Executor | None = None) -> DsmResult:
+    """Dense DSM of the block's photos (``block`` must have photo paths). See the module docstring.
+
+    ``executor`` (see :mod:`.cluster`): where the pairs are matched, one task each (default: a pool of
+    ``threads`` threads here); the fusion always runs here."""
     t0 = time.perf_counter()
     block.require_photos()
     (z_lo, z_hi), search = _search_heights(block, z_range, surface, ior)
@@ -197,21 +202,35 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
         check_photo_size(im.path, block.camera_of(im))
     n_threads = threads or min(4, os.cpu_count() or 1)
     gray = _GreyPhotos(block, scale, keep=2 * n_threads + 4, mask_glint=settings.mask_glint)
+    geom = GridGeometry.of(grid)
 
     def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
         il, ir = block.images[pair.left], block.images[pair.right]
-        depth = _rect_depth_range(block, pair, search)
-        rect = rectify(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose, depth, scale)
-        if min(rect.size) < 16:
-            return np.zeros(0, np.int64), np.zeros(0, np.float32), 0
-        disp = match_pair(gray(pair.left), gray(pair.right), rect, depth, settings)
-        pts = triangulate_disparity(rect, disp, surface, ior)
-        pts = pts[(pts[:, 2] >= search[0]) & (pts[:, 2] <= search[1])]
-        idx, z = _cell_medians(pts, grid)
-        return idx, z, len(pts)
+        return _pair_cells(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose,
+                           _rect_depth_range(block, pair, search), scale, search, surface, ior, geom, settings,
+                           lambda: gray(pair.left), lambda: gray(pair.right))
 
     order = sorted(range(len(pairs)), key=lambda k: (pairs[k].left, pairs[k].right))
-    results = _in_order(one, [pairs[k] for k in order], n_threads, progress, cancelled)
+    todo = [pairs[k] for k in order]
+    if executor is None:
+        with ThreadPoolExecutor(max_workers=n_threads) as pool:
+            results = _in_order(lambda pair: pool.submit(one, pair), todo, progress, cancelled)
+    else:
+        # One task per pair on the executor (a cluster: the workers read the photos themselves); the
+        # fusion below runs here, on the pairs in the same order, so the DSM is the embedded one to the bit.
+        water = share(executor, surface)
+
+        def submit(pair: Pair):
+            il, ir = block.images[pair.left], block.images[pair.right]
+            return executor.submit(match_task, block.camera_of(il), il.path, il.pose, block.camera_of(ir),
+                                   ir.path, ir.pose, _rect_depth_range(block, pair, search), scale, search, water,
+                                   ior, geom, settings)
+        full = _in_order(submit, todo, progress, cancelled)
+        for pair, r in zip(todo, full):
+            for side, k in ((0, pair.left), (1, pair.right)):
+                if side in r[3]:
+                    gray.glint_share[k] = r[3][side]
+        results = [r[:3] for r in full]
     data, n_out, n_fill = _fuse(results, grid)
     notes = [f"{n_out} outlier cells dropped, {n_fill} hole cells filled"]
     shares = {block.images[k].name: v for k, v in sorted(gray.glint_share.items())}
@@ -237,6 +256,96 @@ def _search_heights(block: Block, z_range: tuple[float, float] | None, surface: 
     return (z_lo, z_hi), (z_lo - pad, z_hi + pad)
 
 
+@dataclass(frozen=True)
+class GridGeometry:
+    """Where a DSM grid lies (what :func:`_cell_medians` needs of it), without its cells: a task argument."""
+    x0: float
+    y0: float
+    dx: float
+    dy: float
+    shape: tuple[int, int]
+
+    @classmethod
+    def of(cls, grid: Raster) -> "GridGeometry":
+        return cls(grid.x0, grid.y0, grid.dx, grid.dy, tuple(grid.shape))
+
+
+def _pair_cells(cam_l, pose_l, cam_r, pose_r, depth: tuple[float, float], scale: float, search: tuple[float, float],
+                surface: Surface | None, ior: float | None, grid: GridGeometry, settings: MatchSettings,
+                grey_left, grey_right) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
+    """One pair rectified, matched, triangulated and reduced to its cell medians (the photos from the
+    ``grey_*`` callables, read only when the rectified pair is large enough to match)."""
+    rect = rectify(cam_l, pose_l, cam_r, pose_r, depth, scale)
+    if min(rect.size) < 16:
+        return np.zeros(0, np.int64), np.zeros(0, np.float32), 0
+    disp = match_pair(grey_left(), grey_right(), rect, depth, settings)
+    pts = triangulate_disparity(rect, disp, surface, ior)
+    pts = pts[(pts[:, 2] >= search[0]) & (pts[:, 2] <= search[1])]
+    idx, z = _cell_medians(pts, grid)
+    return idx, z, len(pts)
+
+
+def match_task(cam_l, path_l: str, pose_l, cam_r, path_r: str, pose_r, depth: tuple[float, float], scale: float,
+               search: tuple[float, float], surface: Surface | None, ior: float | None, grid: GridGeometry,
+               settings: MatchSettings) -> tuple[NDArray[np.int64], NDArray[np.float32], int, dict[int, float]]:
+    """One pair's cell medians on a worker (top level and plain data, so it pickles): the same
+    :func:`_pair_cells` as the embedded run, the photos read here (a few kept per process); with the
+    glint shares of the photos it read, by side (0 left, 1 right)."""
+    shares: dict[int, float] = {}
+
+    def grey(path: str, camera, side: int):
+        def load() -> np.ndarray:
+            img, share_ = _worker_grey(path, camera, scale, settings.mask_glint)
+            if share_ is not None:
+                shares[side] = share_
+            return img
+        return load
+
+    idx, z, n = _pair_cells(cam_l, pose_l, cam_r, pose_r, depth, scale, search, local(surface), ior, grid, settings,
+                            grey(path_l, cam_l, 0), grey(path_r, cam_r, 1))
+    return idx, z, n, shares
+
+
+_WORKER_GREY: OrderedDict[tuple, tuple[np.ndarray, float | None]] = OrderedDict()
+_WORKER_LOCK = threading.Lock()
+_WORKER_KEEP = 6
+
+
+def _worker_grey(path: str, camera, scale: float, mask_glint: bool) -> tuple[np.ndarray, float | None]:
+    """:func:`_load_grey` with a small per-process cache (keyed on the file's size and time too)."""
+    st = os.stat(path)
+    key = (os.path.realpath(path), st.st_size, st.st_mtime_ns, camera.width, camera.height, scale, mask_glint)
+    with _WORKER_LOCK:
+        if key in _WORKER_GREY:
+            _WORKER_GREY.move_to_end(key)
+            return _WORKER_GREY[key]
+    got = _load_grey(path, camera, scale, mask_glint)
+    with _WORKER_LOCK:
+        _WORKER_GREY[key] = got
+        while len(_WORKER_GREY) > _WORKER_KEEP:
+            _WORKER_GREY.popitem(last=False)
+    return got
+
+
+def _load_grey(path: str, camera, scale: float, mask_glint: bool) -> tuple[np.ndarray, float | None]:
+    """One photo in grey at the matching scale, glint blacked out when asked (with its glint share)."""
+    glint = None
+    if mask_glint:
+        raw = read_photo(path, camera)
+        img, glint = to_gray8(raw), glint_mask(raw)
+        del raw
+    else:
+        img = read_gray(path, camera)
+    if scale < 1.0:
+        # Low-pass to the matching scale (the maps sample the full-size photo).
+        img = cv2.GaussianBlur(img, (0, 0), 0.5 / scale)
+    if glint is not None and glint.any():
+        # Glint joins the black border: no content, so match_pair's masks keep it out of matching.
+        img = img.copy()
+        img[glint] = 0
+    return img, (masked_share(glint) if glint is not None else None)
+
+
 class _GreyPhotos:
     """The block's photos in grey at the matching scale, a bounded number held at once (an LRU)."""
 
@@ -252,22 +361,9 @@ class _GreyPhotos:
                 self.cache.move_to_end(k)
                 return self.cache[k]
         im = self.block.images[k]
-        glint = None
-        if self.mask_glint:
-            raw = read_photo(im.path, self.block.camera_of(im))
-            img, glint = to_gray8(raw), glint_mask(raw)
-            del raw
-        else:
-            img = read_gray(im.path, self.block.camera_of(im))
-        if self.scale < 1.0:
-            # Low-pass to the matching scale (the maps sample the full-size photo).
-            img = cv2.GaussianBlur(img, (0, 0), 0.5 / self.scale)
-        if glint is not None and glint.any():
-            # Glint joins the black border: no content, so match_pair's masks keep it out of matching.
-            img = img.copy()
-            img[glint] = 0
-        if glint is not None:
-            self.glint_share[k] = masked_share(glint)
+        img, share_ = _load_grey(im.path, self.block.camera_of(im), self.scale, self.mask_glint)
+        if share_ is not None:
+            self.glint_share[k] = share_
         with self.lock:
             self.cache[k] = img
             while len(self.cache) > self.keep:
@@ -275,19 +371,18 @@ class _GreyPhotos:
         return img
 
 
-def _in_order(work, items: list, threads: int, progress: Progress | None, cancelled: CancelCheck | None) -> list:
-    """``work`` on every item in a thread pool; results in order, progress after each, cancel between."""
+def _in_order(submit, items: list, progress: Progress | None, cancelled: CancelCheck | None) -> list:
+    """``submit(item)`` (a future) for every item; results in order, progress after each, cancel between."""
     results = []
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        futures = [pool.submit(work, it) for it in items]
-        for done, fut in enumerate(futures, start=1):
-            if cancelled is not None and cancelled():
-                for f in futures:
-                    f.cancel()
-                check_cancel(cancelled, "dense matching")
-            results.append(fut.result())
-            if progress is not None:
-                progress(done, len(items), f"pair {done}")
+    futures = [submit(it) for it in items]
+    for done, fut in enumerate(futures, start=1):
+        if cancelled is not None and cancelled():
+            for f in futures:
+                f.cancel()
+            check_cancel(cancelled, "dense matching")
+        results.append(fut.result())
+        if progress is not None:
+            progress(done, len(items), f"pair {done}")
     return results
 
 

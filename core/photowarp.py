@@ -9,12 +9,13 @@ resumes with nothing lost.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import shutil
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import cv2
@@ -22,6 +23,7 @@ import numpy as np
 
 from .atomic import atomic_path, read_json, write_json
 from .block import Block, BlockImage
+from .cluster import local, share, slots
 from .errors import BathywarpError, InputError, SettingsError, is_user_fault
 from .jpeg_meta import metadata_segments, with_metadata
 from .photos import decode_photo
@@ -80,20 +82,25 @@ def _read_bytes(path: str) -> bytes:
 def warp_photo(block: Block, image: BlockImage, dsm: RaycastGrid, surface: WaterSurface, ior: float,
                out_path: str, settings: WarpSettings = WarpSettings()) -> dict:
     """Warp one photo into ``out_path``; returns its statistics."""
+    return warp_one(block.camera_of(image), image, dsm, surface, ior, out_path, settings, block.source)
+
+
+def warp_one(camera, image: BlockImage, dsm: RaycastGrid, surface: WaterSurface, ior: float, out_path: str,
+             settings: WarpSettings = WarpSettings(), source: str | None = None) -> dict:
+    """:func:`warp_photo` on plain data (the photo's camera instead of the block): what a worker runs."""
     t0 = time.perf_counter()
-    camera = block.camera_of(image)
     if image.path is None:
-        raise InputError(block.source, f"no photo file for image {image.name!r}")
+        raise InputError(source, f"no photo file for image {image.name!r}")
     ext = os.path.splitext(image.path)[1].lower()
     try:
-        return _warp_photo(block, image, camera, dsm, surface, ior, out_path, settings, ext, t0)
+        return _warp_photo(image, camera, dsm, surface, ior, out_path, settings, ext, t0)
     except Exception as exc:
         if is_user_fault(exc) and not isinstance(exc, (BathywarpError, OSError)):
             raise InputError(image.path, f"cannot be warped: {exc}") from exc
         raise
 
 
-def _warp_photo(block: Block, image: BlockImage, camera, dsm: RaycastGrid, surface: WaterSurface, ior: float,
+def _warp_photo(image: BlockImage, camera, dsm: RaycastGrid, surface: WaterSurface, ior: float,
                 out_path: str, settings: WarpSettings, ext: str, t0: float) -> dict:
     assert image.path is not None
     with ThreadPoolExecutor(max_workers=1) as reader:
@@ -159,13 +166,25 @@ def output_paths(block: Block, out_dir: str, stats_dir: str) -> list[tuple[str, 
     return paths
 
 
+def warp_task(camera, image: BlockImage, dsm: RaycastGrid, surface: WaterSurface, ior: float, out: str, meta: str,
+              key: str, settings: WarpSettings, source: str | None = None) -> dict:
+    """One photo warped into ``out`` and its statistics written to ``meta``: the task of :func:`warp_block`,
+    in a thread here or on a cluster worker (top level and plain data, so it pickles)."""
+    st = {**warp_one(camera, image, local(dsm), local(surface), ior, out, settings, source), "key": key}
+    write_json(meta, st, indent=None, sort_keys=False)
+    return st
+
+
 def warp_block(block: Block, dsm: RaycastGrid, surface: WaterSurface, ior: float, out_dir: str,
                stats_dir: str, settings: WarpSettings = WarpSettings(), threads: int | None = None,
-               progress: Progress | None = None, cancelled: CancelCheck | None = None) -> list[dict]:
+               progress: Progress | None = None, cancelled: CancelCheck | None = None,
+               executor: Executor | None = None) -> list[dict]:
     """Warp every photo of the block into ``out_dir`` (sub-folders mirrored); finished photos are skipped.
 
     A finished photo is kept only when it was warped with the same settings, DSM,
-    water surface, camera and source photo; otherwise the run is refused.
+    water surface, camera and source photo; otherwise the run is refused. ``executor``
+    (see :mod:`.cluster`): where the photos are warped, one task each; default a pool of
+    ``threads`` threads here. On a cluster the workers read and write the same paths.
     """
     settings.check(block)
     surface.check_cameras_above(block.centres, block.names)
@@ -189,19 +208,18 @@ def warp_block(block: Block, dsm: RaycastGrid, surface: WaterSurface, ior: float
     if progress is not None and done:
         progress(done, total, "resumed")
 
-    def one(im: BlockImage, out: str, meta: str, key: str) -> dict:
-        st = {**warp_photo(block, im, dsm, surface, ior, out, settings), "key": key}
-        write_json(meta, st, indent=None, sort_keys=False)
-        return st
-
-    workers = threads or min(4, os.cpu_count() or 1)
+    workers = slots(executor, threads or min(4, os.cpu_count() or 1))
     pending: dict[Future, BlockImage] = {}
     queue = list(jobs)
-    with ThreadPoolExecutor(max_workers=workers) as pool:
+    with contextlib.ExitStack() as stack:
+        pool = executor if executor is not None else stack.enter_context(ThreadPoolExecutor(max_workers=workers))
+        # On a cluster the DSM and the water surface are sent to every worker once, not with every photo.
+        grid, water = (share(executor, dsm), share(executor, surface)) if jobs else (dsm, surface)
         while queue or pending:
             while queue and len(pending) < 2 * workers and not (cancelled is not None and cancelled()):
                 im, out, meta, key = queue.pop(0)
-                pending[pool.submit(one, im, out, meta, key)] = im
+                pending[pool.submit(warp_task, block.camera_of(im), im, grid, water, ior, out, meta, key,
+                                    settings, block.source)] = im
             if not pending:
                 break
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -90,6 +91,7 @@ class _Run:
     grid: Raster | None = None
     positions: dict | None = None       # camera positions (read_positions), the datum of any re-orientation
     prior: tuple | None = None          # (M, 3) positions, (M,) sigmas in the local frame: retriangulate's datum
+    executor: Executor | None = None    # where photos are warped and pairs matched (core.cluster); None: threads
 
     def stage(self, k: int, label: str) -> Progress:
         total_steps = 1 + (1 if self.settings.mode == "direct" else self.settings.iterations)
@@ -114,7 +116,7 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
                    resume_with: Raster | str | None = None, reference: Raster | None = None,
                    progress: Progress | None = None, cancelled: CancelCheck | None = None,
                    max_pixels: int = DEFAULT_MAX_PIXELS, max_cells: int = DEFAULT_MAX_CELLS,
-                   positions: dict | None = None) -> dict:
+                   positions: dict | None = None, executor: Executor | None = None) -> dict:
     """Run (or resume) the loop; returns the report (also written to OUT/report.json).
 
     ``provisional_dsm`` and ``resume_with`` are DSMs in the block's frame, loaded by the
@@ -122,6 +124,8 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
     (:func:`~.adjust.read_positions`, names relative to the photos folder), the datum of
     ``settings.reorient`` (default: the block's own camera centres). Nothing is written
     before :func:`~.checks.validate` passes; one process at a time holds the run folder.
+    ``executor`` (:mod:`.cluster`, e.g. a Dask cluster's): where the photos are warped and the pairs
+    matched; not a setting (the run's fingerprint and resume do not depend on it, nor do the results).
     """
     validate(block, settings, {"--dsm": provisional_dsm if isinstance(provisional_dsm, str) else None,
                                "--resume-with": resume_with if isinstance(resume_with, str) else None},
@@ -140,7 +144,7 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
         report: dict = {"settings": {**fp, "iterations": settings.iterations, "tolerance": _tolerance(settings, gsd)},
                         "gsd": gsd, "iterations": [], "status": "running", "notes": []}
         run = _Run(block, folder, settings, settings.surface, report, progress,
-                   cancelled, reference, positions=positions)
+                   cancelled, reference, positions=positions, executor=executor)
         _reorient_first(run)
         t_run = time.perf_counter()
         outcome = _iterate(run, _provisional(run, provisional_dsm), resume_with)
@@ -285,7 +289,8 @@ def _provisional(run: _Run, provisional_dsm: Raster | None) -> Raster:
             if z_range is None:
                 z_range = estimate_z_range(run.block)
             res = build_dsm(run.block, cell=run.settings.cell, z_range=z_range, settings=run.settings.match,
-                            threads=run.settings.threads, progress=run.stage(0, "matching"), cancelled=run.cancelled)
+                            threads=run.settings.threads, progress=run.stage(0, "matching"), cancelled=run.cancelled,
+                            executor=run.executor)
             dsm0 = res.raster
             source = {"source": "embedded matcher, original photos", **asdict(res.stats())}
         if not dsm0.valid.any():
@@ -323,7 +328,7 @@ def _iteration(run: _Run, k: int, prev: Raster, resume_with: Raster | None) -> I
     if s.mode == "direct":
         res = build_dsm(run.block, grid=run.grid, cell=s.cell, z_range=run.z_range, surface=run.surface, ior=s.ior,
                         settings=s.match, threads=s.threads, progress=run.stage(k, "refracted matching"),
-                        cancelled=run.cancelled)
+                        cancelled=run.cancelled, executor=run.executor)
         new, st.dsm = res.raster, asdict(res.stats())
     else:
         warped = _warp_iteration(run, k, prev, st)
@@ -350,7 +355,8 @@ def _matched(run: _Run, k: int, warped: Block, prev: Raster, st: IterationStats)
     t1 = time.perf_counter()
     check_cancel(run.cancelled, "the DSM of the warped photos")
     res = build_dsm(warped, grid=run.grid, cell=s.cell, z_range=_widen(run.z_range, prev), settings=s.match,
-                    threads=s.threads, progress=run.stage(k, "matching"), cancelled=run.cancelled)
+                    threads=s.threads, progress=run.stage(k, "matching"), cancelled=run.cancelled,
+                    executor=run.executor)
     new, st.dsm = res.raster, asdict(res.stats())
     st.dsm_seconds = round(time.perf_counter() - t1, 2)
     if new.valid.any() and s.relaxation != 1.0:
@@ -412,7 +418,7 @@ def _warp_iteration(run: _Run, k: int, dsm: Raster, st: IterationStats) -> Block
     band = int(np.ceil(0.1 * max(dsm.shape)))       # carry the DSM's edges out by 10% of its size
     stats = warp_block(run.block, RaycastGrid(extended(dsm, band)), run.surface, s.ior, f.images(k),
                        f.warp_stats(k), s.warp, threads=s.threads, progress=run.stage(k, "warp"),
-                       cancelled=run.cancelled)
+                       cancelled=run.cancelled, executor=run.executor)
     st.warp = WarpSummary.of_photos(stats)
     if st.warp.moved_nothing:
         run.report["notes"].append(f"iteration {k}: no photo moved (no grid ray reached the DSM below the "

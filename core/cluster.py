@@ -1,0 +1,174 @@
+"""Where the per-photo warp and the per-pair matching run: threads in this process (the default), or Dask.
+
+The core parallelises two loops: :func:`~.photowarp.warp_block` one task per photo,
+:func:`~.dsm.build_dsm` one task per pair. Both take an optional ``executor``: anything
+with ``submit(fn, *args) -> concurrent.futures.Future`` (a :class:`concurrent.futures.Executor`,
+or the :class:`ClusterExecutor` of :func:`open_cluster` over a Dask cluster). Without one they
+run in a thread pool as always.
+
+The tasks are top-level functions on plain data (paths, numpy arrays, the camera, pose,
+surface and settings dataclasses), so they pickle. The photos are read and the warped
+photos written by the workers at the same paths: on a cluster, the photos and the output
+folder must be on storage every worker sees under the same path (NFS, a parallel file
+system). Results are bit for bit those of the embedded run: every task computes exactly
+what the thread does, and the reduction (the fusion of the pairs' cells into the DSM) runs on
+the client, in the same order.
+
+Dask is optional (``pip install 'bathywarp[dask]'``); nothing here imports it before
+:func:`open_cluster` is called.
+"""
+from __future__ import annotations
+
+import contextlib
+import pickle
+import threading
+import uuid
+from collections import OrderedDict
+from concurrent.futures import Executor, Future
+from typing import Any, Callable, Iterator
+
+from .errors import SettingsError
+
+#: The one line a cluster option gives without Dask.
+NEEDS_DASK = "needs Dask: pip install 'bathywarp[dask]'"
+
+
+def _distributed():
+    try:
+        import distributed
+    except ImportError:
+        return None
+    return distributed
+
+
+def check_cluster(scheduler: str | None, workers: int | None, flag: str = "--scheduler/--workers") -> None:
+    """Refuse a cluster request that cannot work, before any work: both given, a bad count, no Dask."""
+    if scheduler is not None and workers is not None:
+        raise SettingsError("give either --scheduler ADDRESS (a running Dask scheduler) or --workers N "
+                            "(a local cluster), not both")
+    if workers is not None and (int(workers) != workers or workers < 1):
+        raise SettingsError(f"--workers {workers} must be a whole number, at least 1")
+    if scheduler is not None and not str(scheduler).strip():
+        raise SettingsError("--scheduler needs the address of a running Dask scheduler (tcp://host:8786)")
+    if (scheduler is not None or workers is not None) and _distributed() is None:
+        raise SettingsError(f"{flag} {NEEDS_DASK}")
+
+
+class ClusterExecutor(Executor):
+    """A :class:`concurrent.futures.Executor` over a Dask ``Client``: ``submit`` gives ordinary
+    ``concurrent.futures.Future`` objects; :meth:`share` sends a large argument (the DSM) to every
+    worker once, and the handle it returns is passed to ``submit`` in its place."""
+
+    def __init__(self, client: Any) -> None:
+        self.client = client
+        self._inner = client.get_executor(pure=False)
+
+    def submit(self, fn: Callable, /, *args: Any, **kwargs: Any) -> Future:
+        return self._inner.submit(fn, *args, **kwargs)
+
+    def share(self, obj: Any) -> Any:
+        # Sent as one pickled blob, unpickled once per worker process (:func:`local`): arrays scattered
+        # as they are came out of Dask's buffers several times slower to compute on (the warp 7x here).
+        return self.client.scatter(Shared(obj), broadcast=True, hash=False)
+
+    @property
+    def slots(self) -> int:
+        """Tasks the cluster runs at once: the workers' threads."""
+        info = self.client.scheduler_info(n_workers=-1) if _takes_n_workers(self.client) \
+            else self.client.scheduler_info()
+        return max(1, sum(int(w.get("nthreads", 1)) for w in info.get("workers", {}).values()))
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        self._inner.shutdown(wait=wait)
+
+
+def _takes_n_workers(client: Any) -> bool:
+    import inspect
+
+    try:
+        return "n_workers" in inspect.signature(client.scheduler_info).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+class Shared:
+    """An object sent once to every worker: its pickle, and a token naming it in :func:`local`'s cache."""
+
+    __slots__ = ("token", "blob")
+
+    def __init__(self, obj: Any) -> None:
+        self.token = uuid.uuid4().hex
+        self.blob = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+
+    def __getstate__(self) -> tuple[str, bytes]:
+        return self.token, self.blob
+
+    def __setstate__(self, state: tuple[str, bytes]) -> None:
+        self.token, self.blob = state
+
+
+_LOCAL: OrderedDict[str, Any] = OrderedDict()
+_LOCAL_LOCK = threading.Lock()
+_LOCAL_KEEP = 4
+
+
+def local(obj: Any) -> Any:
+    """In a task: the object of a :class:`Shared` handle (unpickled once per process, a few kept), or ``obj``."""
+    if not isinstance(obj, Shared):
+        return obj
+    with _LOCAL_LOCK:
+        if obj.token in _LOCAL:
+            _LOCAL.move_to_end(obj.token)
+            return _LOCAL[obj.token]
+    value = pickle.loads(obj.blob)
+    with _LOCAL_LOCK:
+        _LOCAL[obj.token] = value
+        while len(_LOCAL) > _LOCAL_KEEP:
+            _LOCAL.popitem(last=False)
+    return value
+
+
+def share(executor: Executor | None, obj: Any) -> Any:
+    """``obj`` as a task argument for ``executor``: a handle on a cluster (sent once), else itself."""
+    fn = getattr(executor, "share", None)
+    return fn(obj) if fn is not None else obj
+
+
+def slots(executor: Executor | None, default: int) -> int:
+    """How many tasks ``executor`` runs at once (bounds what is kept in flight)."""
+    n = getattr(executor, "slots", None) if executor is not None else None
+    if n is None and executor is not None:
+        n = getattr(executor, "_max_workers", None)
+    return int(n) if n else default
+
+
+@contextlib.contextmanager
+def open_cluster(scheduler: str | None = None, workers: int | None = None,
+                 timeout: float = 30.0) -> Iterator[ClusterExecutor | None]:
+    """An executor on a running Dask scheduler (``scheduler``: ``tcp://host:8786``), or on a local cluster
+    of ``workers`` single-threaded worker processes started here and closed on leaving; None (embedded
+    threads) when neither is given."""
+    check_cluster(scheduler, workers)
+    if scheduler is None and workers is None:
+        yield None
+        return
+    distributed = _distributed()
+    assert distributed is not None
+    with contextlib.ExitStack() as stack:
+        if scheduler is not None:
+            try:
+                client = stack.enter_context(distributed.Client(scheduler, timeout=timeout))
+            except (OSError, TimeoutError) as exc:
+                raise SettingsError(f"--scheduler {scheduler}: no Dask scheduler answers there ({exc})") from exc
+        else:
+            cluster = stack.enter_context(distributed.LocalCluster(
+                n_workers=int(workers), threads_per_worker=1, processes=True, dashboard_address=":0",
+                worker_dashboard_address=None, silence_logs=40,
+                # one BLAS/OpenMP thread per single-threaded worker process
+                env={"OMP_NUM_THREADS": "1"}))
+            client = stack.enter_context(distributed.Client(cluster, timeout=timeout))
+        ex = ClusterExecutor(client)
+        try:
+            yield ex
+        finally:
+            ex.shutdown(wait=False)

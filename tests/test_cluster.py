@@ -1,0 +1,194 @@
+"""Dask (core/cluster.py): the warp and the matching on a local cluster give the embedded run's bytes.
+
+A small analytic block (8 photos of 320x240 through a horizontal water plane, the analytic
+beach as DSM) is warped and matched embedded (threads) and on a LocalCluster of 2
+single-threaded worker processes: the warped photos are byte-identical and the DSMs are equal
+cell for cell (NaNs included). Also: ``warp --workers 2`` end to end, a cluster lost midway
+(the rerun resumes to the same photos), and without Dask the flags refuse with one line.
+The Dask tests are skipped where ``distributed`` is not installed.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from bathywarp.core.cluster import NEEDS_DASK, check_cluster
+from bathywarp.core.dsm import build_dsm
+from bathywarp.core.errors import SettingsError
+from bathywarp.core.io_colmap import write_colmap
+from bathywarp.core.io_geotiff import write_geotiff
+from bathywarp.core.photowarp import warp_block
+from bathywarp.core.raycast import RaycastGrid
+from bathywarp.core.surface import WaterSurface
+from bathywarp.sim.analytic import render_block
+from bathywarp.sim.scene import FlightPlan, make_survey
+
+N = 1.34
+Z_RANGE = (-6.5, 3.5)
+
+
+def _plan() -> FlightPlan:
+    return FlightPlan(height=60.0, overlap=80.0, sidelap=60.0, strips=2, photos_per_strip=4, focal_mm=8.8,
+                      sensor_mm=13.2, width=320, height_px=240, water_level=0.0, attitude_sigma_deg=0.5, seed=3)
+
+
+@pytest.fixture(scope="module")
+def wet(tmp_path_factory):
+    """(root, block on root/photos, the true seabed): photos/, colmap/, truth.tif."""
+    plan = _plan()
+    sv = make_survey(plan, N)
+    truth = sv.terrain.raster(sv.extent, plan.gsd)
+    root = str(tmp_path_factory.mktemp("cluster"))
+    block = render_block(sv.block, truth, os.path.join(root, "photos"), plan.gsd, WaterSurface.horizontal(0.0), N)
+    write_colmap(block, os.path.join(root, "colmap"))
+    write_geotiff(truth, os.path.join(root, "truth.tif"))
+    return root, block, truth
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A ClusterExecutor on a LocalCluster of 2 single-threaded worker processes."""
+    pytest.importorskip("distributed")
+    from bathywarp.core.cluster import open_cluster
+
+    with open_cluster(workers=2) as ex:
+        yield ex
+
+
+def _hashes(folder: str) -> dict[str, str]:
+    out = {}
+    for dp, _, fs in os.walk(folder):
+        for f in fs:
+            if f.endswith(".json") or ".bathywarp" in dp:
+                continue
+            p = os.path.join(dp, f)
+            out[os.path.relpath(p, folder)] = hashlib.sha256(open(p, "rb").read()).hexdigest()
+    return out
+
+
+def _warp(block, truth, out: str, **kw) -> list[dict]:
+    return warp_block(block, RaycastGrid(truth), WaterSurface.horizontal(0.0), N, out, os.path.join(out, ".meta"),
+                      **kw)
+
+
+def _strip(stats: list[dict]) -> list[dict]:
+    return [{k: v for k, v in s.items() if k != "seconds"} for s in stats]
+
+
+def _same_dsm(a, b) -> None:
+    assert a.raster.shape == b.raster.shape and (a.raster.x0, a.raster.y0) == (b.raster.x0, b.raster.y0)
+    assert np.array_equal(a.raster.data, b.raster.data, equal_nan=True)
+    assert (a.pairs, a.points, a.notes, a.glint_share) == (b.pairs, b.points, b.notes, b.glint_share)
+
+
+def test_warp_and_matching_on_a_cluster_are_the_embedded_run_to_the_bit(wet, cluster, tmp_path):
+    root, block, truth = wet
+    ref = _warp(block, truth, str(tmp_path / "threads"), threads=2)
+    got = _warp(block, truth, str(tmp_path / "dask"), executor=cluster)
+    assert _strip(got) == _strip(ref)
+    h = _hashes(str(tmp_path / "threads"))
+    assert len(h) == len(block.images) and h == _hashes(str(tmp_path / "dask"))
+    assert sum(not s["copied"] for s in ref) > 0                  # photos really moved
+
+    warped = block.with_images([type(im)(im.name, im.camera_id, im.pose, str(tmp_path / "dask" / im.name), im.name)
+                                for im in block.images])
+    a = build_dsm(warped, z_range=Z_RANGE, threads=2)
+    b = build_dsm(warped, z_range=Z_RANGE, executor=cluster)
+    _same_dsm(a, b)
+    assert a.raster.valid.mean() > 0.3
+    # the direct correction: refracted triangulation, the water surface sent to the workers
+    s = WaterSurface.horizontal(0.0)
+    _same_dsm(build_dsm(block, z_range=Z_RANGE, surface=s, ior=N, threads=2),
+              build_dsm(block, z_range=Z_RANGE, surface=s, ior=N, executor=cluster))
+
+
+def test_cli_warp_with_two_workers_end_to_end(wet, tmp_path, run_cli):
+    pytest.importorskip("distributed")
+    root = wet[0]
+    args = ["warp", "--images", f"{root}/photos", "--cameras", f"{root}/colmap", "--dsm", f"{root}/truth.tif",
+            "--water-level", "0", "--ior", str(N)]
+    code, out, err = run_cli(*args, "--out", str(tmp_path / "a"), "--threads", "2")
+    assert code == 0, err
+    code, out, err = run_cli(*args, "--out", str(tmp_path / "b"), "--workers", "2")
+    assert code == 0, err
+    assert "8 photos" in out
+    assert _hashes(str(tmp_path / "a")) == _hashes(str(tmp_path / "b"))
+    code, out, err = run_cli(*args, "--out", str(tmp_path / "c"), "--workers", "2", "--threads", "2")
+    assert code == 2 and "not both" in err
+
+
+def test_a_cluster_lost_midway_resumes_to_the_same_photos(wet, tmp_path):
+    pytest.importorskip("distributed")
+    import distributed
+
+    from bathywarp.core.cluster import ClusterExecutor
+
+    root, block, truth = wet
+    ref = _warp(block, truth, str(tmp_path / "ref"), threads=2)
+    out = str(tmp_path / "lost")
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                       silence_logs=50)
+    client = distributed.Client(cluster)
+    seen = []
+
+    def lose(done: int, total: int, msg: str) -> None:     # the whole cluster goes after two photos
+        seen.append(done)
+        if len(seen) == 2:
+            client.close()
+            cluster.close()
+
+    with pytest.raises(Exception):
+        _warp(block, truth, out, executor=ClusterExecutor(client), progress=lose)
+    client.close()
+    cluster.close()
+    kept = _hashes(out)
+    assert 2 <= len(kept) < len(block.images)
+    # the rerun (embedded here; a new cluster the same) keeps the finished photos and warps the rest
+    resumed = []
+    got = _warp(block, truth, out, threads=2, progress=lambda d, t, m: resumed.append(m))
+    assert resumed[0] == "resumed"
+    assert _strip(got) == _strip(ref) and _hashes(out) == _hashes(str(tmp_path / "ref"))
+
+
+def test_a_cancel_on_a_cluster_keeps_the_finished_photos(wet, cluster, tmp_path):
+    from bathywarp.core.progress import Cancelled
+
+    root, block, truth = wet
+    out = str(tmp_path / "cancel")
+    count = []
+    with pytest.raises(Cancelled):
+        _warp(block, truth, out, executor=cluster, progress=lambda d, t, m: count.append(d),
+              cancelled=lambda: len(count) >= 3)
+    assert 3 <= len(_hashes(out)) < len(block.images)
+    got = _warp(block, truth, out, executor=cluster)
+    ref = _warp(block, truth, str(tmp_path / "ref"), threads=2)
+    assert _strip(got) == _strip(ref) and _hashes(out) == _hashes(str(tmp_path / "ref"))
+
+
+@pytest.mark.parametrize("verb", ["warp", "dsm", "correct"])
+@pytest.mark.parametrize("flag", [["--workers", "2"], ["--scheduler", "tcp://127.0.0.1:8786"]])
+def test_without_dask_the_cluster_flags_refuse(wet, tmp_path, run_cli, monkeypatch, verb, flag):
+    monkeypatch.setitem(sys.modules, "distributed", None)          # import distributed -> ImportError
+    root = wet[0]
+    args = {"warp": ["--dsm", f"{root}/truth.tif", "--water-level", "0", "--ior", "1.34"],
+            "dsm": [], "correct": ["--water-level", "0", "--ior", "1.34"]}[verb]
+    out = str(tmp_path / "out")
+    code, _, err = run_cli(verb, "--images", f"{root}/photos", "--cameras", f"{root}/colmap", *args, *flag,
+                           "--out", out + (".tif" if verb == "dsm" else ""))
+    assert code == 2, err
+    assert NEEDS_DASK in err and flag[0] in err
+    assert not os.path.exists(out) and not os.path.exists(out + ".tif")
+    with pytest.raises(SettingsError, match="needs Dask"):
+        check_cluster(None, 2)
+    check_cluster(None, None)                                      # no cluster asked: nothing needed
+
+
+def test_cluster_settings_are_checked():
+    with pytest.raises(SettingsError, match="not both"):
+        check_cluster("tcp://h:8786", 2)
+    with pytest.raises(SettingsError, match="at least 1"):
+        check_cluster(None, 0)
