@@ -24,6 +24,16 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
             three sinusoids in different directions around --wave-length, with new
             random phases for every photo (seeded, recorded in survey.json), and a sun
             lamp (--sun-elevation, --sun-azimuth) makes glints on the water.
+            Rivers: --river (or --terrain river) makes a river reach instead of the
+            beach: a channel flowing along +y through the block's centre, its bed
+            --max-depth (default 3 for a river) below a water surface that falls by
+            --water-slope (default 0.005, 0.5 %) along the flow, banks rising to
+            --land-height above the water on both sides. The water is the tilted plane
+            z = a*x + b*y + c through --water-level at the block's centre, recorded in
+            survey.json's water_surface (as water-level --out writes it, for
+            --water-surface); OUT/shoreline.csv holds RTK water-level points (id,x,y,z)
+            on the true waterline of both banks (1 cm noise in z) and
+            OUT/shoreline_clicked.csv the same line as clicks (id,x,y, up to 2 GSD off).
             The photos are ground truth through real refraction: use them to test a
             correction, and --dry (or --also-dry) for the same photos without water.
 
@@ -49,7 +59,8 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
               bathywarp simulate block --ior 1.34 --also-dry
               bathywarp simulate small --format 480x360 --strips 2 --photos-per-strip 4 --samples 8
               bathywarp simulate high --height 100 --water-level 2.5 --distortion=-0.05,0.01,0,0
-              bathywarp simulate wavy --wave-amplitude 0.1 --wave-length 5 --sun-elevation 65"""))
+              bathywarp simulate wavy --wave-amplitude 0.1 --wave-length 5 --sun-elevation 65
+              bathywarp simulate reach --river --water-slope 0.005 --format 640x480 --photos-per-strip 5"""))
     p.add_argument("out", metavar="OUT", help="output folder (created)")
     g = p.add_argument_group("flight")
     g.add_argument("--height", type=float, default=60.0, metavar="M", help="flying height above the water (default 60)")
@@ -74,7 +85,14 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     g = p.add_argument_group("scene")
     g.add_argument("--water-level", type=float, default=0.0, metavar="Z", help="water surface height (default 0)")
     g.add_argument("--land-height", type=float, default=3.0, metavar="M", help="highest land above the water (default 3)")
-    g.add_argument("--max-depth", type=float, default=6.0, metavar="M", help="deepest seabed below the water (default 6)")
+    g.add_argument("--max-depth", type=float, default=None, metavar="M",
+                   help="deepest seabed below the water (default 6; a river's channel 3)")
+    g.add_argument("--terrain", choices=("beach", "river"), default="beach",
+                   help="beach (the default: land on -x, deepening towards +x) or river (see --river)")
+    g.add_argument("--river", action="store_const", const="river", dest="terrain",
+                   help="a river reach: a channel along +y under a water plane sloping at --water-slope")
+    g.add_argument("--water-slope", type=float, default=0.005, metavar="S",
+                   help="with --river: the water's fall per metre along the flow (+y), e.g. 0.005 = 0.5 %% (default)")
     g.add_argument("--shore-x", type=float, default=None, metavar="X",
                    help="x of the shore line in the block frame, land at x < X (default: 15-90%% of the "
                         "footprints' x extent is the slope, its shore where the slope meets the water)")
@@ -119,15 +137,35 @@ def _run_simulate(args: argparse.Namespace) -> dict:
     settings = cycles.RenderSettings(samples=args.samples, threads=args.threads, jpeg_quality=args.jpeg)
     from ..core.progress import ProgressBar
 
+    river = _river_from(args)
     bar = None if args.json else ProgressBar("render")
     res = sim.simulate(args.out, plan, ior_from(args), dry=args.dry, also_dry=args.also_dry,
-                       land_height=args.land_height, max_depth=args.max_depth, checkpoints=args.checkpoints,
+                       land_height=args.land_height, max_depth=_max_depth(args), checkpoints=args.checkpoints,
                        settings=settings, progress=bar, position_noise=args.position_noise, shore_x=args.shore_x,
-                       waves=waves)
+                       waves=waves, river=river)
     if not args.json:
+        where = f"water at {res['water_level']:g}" if river is None else \
+            f"a river, water at {res['water_level']:g} at the centre falling {river.slope:g} per metre along +y"
         print(f"{res['photos']} photos per folder ({', '.join(res['folders'])}), GSD {res['gsd']:.3f} m, "
-              f"water at {res['water_level']:g}, n = {res['ior']:.4f}; written to {args.out}")
+              f"{where}, n = {res['ior']:.4f}; written to {args.out}")
     return res
+
+
+def _max_depth(args: argparse.Namespace) -> float:
+    if args.max_depth is not None:
+        return args.max_depth
+    return 3.0 if getattr(args, "terrain", "beach") == "river" else 6.0
+
+
+def _river_from(args: argparse.Namespace):
+    """The river the flags ask for, or None for the beach."""
+    if getattr(args, "terrain", "beach") != "river":
+        return None
+    from ..sim.scene import River
+
+    if args.shore_x is not None:
+        raise BathywarpError("--shore-x moves the beach's shore line: a river (--river) has two banks along y")
+    return River(slope=args.water_slope)
 
 
 def _plan_from(args: argparse.Namespace):
@@ -156,10 +194,12 @@ def _run_generator(args: argparse.Namespace) -> dict:
 
     if getattr(args, "wave_amplitude", 0.0):
         raise BathywarpError("the analytic renderer draws calm water: waves need --renderer cycles")
+    if getattr(args, "terrain", "beach") == "river":
+        raise BathywarpError("the analytic renderer draws the beach only: a river (--river) needs --renderer cycles")
     plan = _plan_from(args)
     bar = None if args.json else ProgressBar("render")
     res = generate(args.out, plan, ior_from(args), dry=args.dry, also_dry=args.also_dry,
-                   land_height=args.land_height, max_depth=args.max_depth, checkpoints=args.checkpoints,
+                   land_height=args.land_height, max_depth=_max_depth(args), checkpoints=args.checkpoints,
                    jpeg_quality=args.jpeg, threads=args.threads or os.cpu_count() or 1, progress=bar,
                    position_noise=args.position_noise, shore_x=args.shore_x)
     if not args.json:

@@ -17,6 +17,9 @@ refraction mixed by Fresnel with a slightly rough mirror (``GLINT_ROUGHNESS``), 
 glints. The seabed stays emission-only, so the sun lights nothing else. At amplitude 0 the scene
 is the calm plane above, unchanged.
 
+A river (``survey.plane``, a tilted water plane z = a·x + b·y + c) tilts the water quad (and the
+wavy grid's mean surface) onto that plane: its normal is (−a, −b, 1) normalised.
+
 Everything happens in a scene of its own that is removed afterwards, so running
 this inside a user's Blender session leaves their file as it was.
 """
@@ -135,9 +138,12 @@ def _water_material(ior: float) -> bpy.types.Material:
 def _water_mesh(survey: Survey) -> bpy.types.Mesh:
     xmin, xmax, ymin, ymax = survey.extent
     pad = 0.5 * max(xmax - xmin, ymax - ymin)
-    z = survey.plan.water_level
-    verts = [(xmin - pad, ymin - pad, z), (xmax + pad, ymin - pad, z), (xmax + pad, ymax + pad, z),
-             (xmin - pad, ymax + pad, z)]
+    corners = [(xmin - pad, ymin - pad), (xmax + pad, ymin - pad), (xmax + pad, ymax + pad), (xmin - pad, ymax + pad)]
+    if survey.plane is None:
+        z = survey.plan.water_level
+        verts = [(x, y, z) for x, y in corners]
+    else:   # a river: the plane z = a·x + b·y + c, i.e. the level plane tilted about the axis across the flow
+        verts = [(x, y, float(survey.water_height(x, y))) for x, y in corners]
     mesh = bpy.data.meshes.new("bathywarp_sim_water")
     mesh.from_pydata(verts, [], [(0, 1, 2, 3)])   # counter-clockwise from above: normal +Z, into the air
     mesh.update()
@@ -161,7 +167,8 @@ def _wave_grid(survey: Survey) -> tuple[NDArray[np.float64], NDArray[np.float64]
 def wave_vertices(survey: Survey, x: NDArray[np.float64], y: NDArray[np.float64], photo: int) -> NDArray[np.float64]:
     """(N, 3) water vertices at (x, y) for photo number ``photo`` (flight order) of the survey."""
     phases = survey.waves.phases(len(survey.block.images))[photo]
-    return np.column_stack([x, y, survey.plan.water_level + survey.waves.height(x, y, phases)])
+    level = survey.plan.water_level if survey.plane is None else survey.water_height(x, y)
+    return np.column_stack([x, y, level + survey.waves.height(x, y, phases)])
 
 
 def _wavy_water_mesh(survey: Survey) -> tuple[bpy.types.Mesh, NDArray[np.float64], NDArray[np.float64]]:

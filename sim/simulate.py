@@ -12,7 +12,11 @@ Writes into OUT::
     calibration/cameras.txt   the true camera, COLMAP text (for ``sfm --calibration``)
     survey.json        water level, refractive index, GSD, flight, terrain, render settings; with waves
                        (amplitude > 0) ``waves``: amplitude, wavelength, seed, sun, the sinusoids and
-                       every photo's phases
+                       every photo's phases; for a river ``water_surface`` (the true tilted plane,
+                       {"model": "tilted", "plane": [a, b, c]}, as ``water-level --out`` writes it)
+    shoreline.csv      a river's RTK shoreline: id,x,y,z water-level points on the true waterline of both
+                       banks, 1 cm Gaussian noise in z (seeded)
+    shoreline_clicked.csv  the same line clicked in the photos: id,x,y, up to 2 GSD off horizontally
 
 Rerunning the same command renders only the photos that are missing.
 """
@@ -33,7 +37,7 @@ from ..core.io_geotiff import write_geotiff
 from ..core.io_metashape import write_metashape_xml
 from ..core.progress import Progress, CancelCheck, check_cancel
 from .analytic import write_calibration, write_positions   # bpy-free, shared with the generator
-from .scene import PLAN_FIELDS_SINCE, FlightPlan, Waves, check_points, make_survey
+from .scene import PLAN_FIELDS_SINCE, FlightPlan, River, Waves, check_points, make_survey, shoreline_points
 from .cycles import RenderSettings, render_survey
 
 DEFAULT_POSITION_NOISE = 0.02
@@ -54,12 +58,13 @@ def simulate(out: str, plan: FlightPlan, ior: float, dry: bool = False, also_dry
              land_height: float = 3.0, max_depth: float = 6.0, checkpoints: int = 40,
              settings: RenderSettings = RenderSettings(), progress: Progress | None = None,
              cancelled: CancelCheck | None = None, position_noise: float = DEFAULT_POSITION_NOISE,
-             shore_x: float | None = None, waves: Waves | None = None) -> dict:
+             shore_x: float | None = None, waves: Waves | None = None, river: River | None = None) -> dict:
     """Render the block into ``out`` (see the module docstring). ``waves`` with an amplitude above 0 renders
-    a wavy water surface (new phases per photo) with sun glint, recorded in survey.json's ``waves``."""
+    a wavy water surface (new phases per photo) with sun glint, recorded in survey.json's ``waves``;
+    ``river`` a river reach under a tilted water plane (with shoreline.csv, shoreline_clicked.csv)."""
     if not (np.isfinite(position_noise) and position_noise >= 0):
         raise SettingsError(f"position noise {position_noise} must be a number of metres, 0 or more")
-    survey = make_survey(plan, ior, land_height, max_depth, shore_x, waves)
+    survey = make_survey(plan, ior, land_height, max_depth, shore_x, waves, river)
     desc = survey.describe()
     if "waves" in desc:     # the phases under the photos' file names
         ext = ".jpg" if settings.jpeg_quality else ".png"
@@ -85,6 +90,8 @@ def simulate(out: str, plan: FlightPlan, ior: float, dry: bool = False, also_dry
     write_checkpoints(os.path.join(out, "checkpoints.csv"), check_points(survey.terrain, block, checkpoints, plan.seed))
     write_positions(os.path.join(out, "positions.csv"), block, position_noise, plan.seed)
     write_calibration(os.path.join(out, "calibration", "cameras.txt"), block)
+    if survey.plane is not None:
+        write_shoreline(out, survey)
     write_json(meta_path, desc, sort_keys=False)
     jobs = [("photos", not dry)] + ([("photos_dry", False)] if also_dry and not dry else [])
     total = len(block.images) * len(jobs)
@@ -99,5 +106,21 @@ def simulate(out: str, plan: FlightPlan, ior: float, dry: bool = False, also_dry
         render_survey(survey, os.path.join(out, folder), water, settings, step, cancelled)
         done += len(block.images)
     check_cancel(cancelled, "rendering")
-    return {"out": out, "photos": len(block.images), "gsd": plan.gsd, "water_level": plan.water_level,
-            "ior": survey.ior, "folders": [f for f, _ in jobs]}
+    res = {"out": out, "photos": len(block.images), "gsd": plan.gsd, "water_level": plan.water_level,
+           "ior": survey.ior, "folders": [f for f, _ in jobs]}
+    if survey.plane is not None:
+        res["water_surface"] = {"model": "tilted", "plane": list(survey.plane)}
+    return res
+
+
+def write_shoreline(out: str, survey) -> None:
+    """A river's shoreline.csv (id,x,y,z: RTK water-level points) and shoreline_clicked.csv (id,x,y)."""
+    from ..core.atomic import atomic_path
+
+    rtk, clicked, _ = shoreline_points(survey.terrain, survey.block, survey.plan.gsd, seed=survey.plan.seed)
+    for name, rows, head in (("shoreline.csv", rtk, "id,x,y,z"), ("shoreline_clicked.csv", clicked, "id,x,y")):
+        with atomic_path(os.path.join(out, name), suffix=".csv") as tmp:
+            with open(tmp, "w", encoding="utf-8", newline="") as fh:
+                fh.write(head + "\n")
+                for r in rows:
+                    fh.write(r[0] + "".join(f",{v:.4f}" for v in r[1:]) + "\n")
