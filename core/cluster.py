@@ -165,7 +165,7 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
                 n_workers=int(workers), threads_per_worker=1, processes=True, dashboard_address=":0",
                 worker_dashboard_address=None, silence_logs=40,
                 # one BLAS/OpenMP thread per single-threaded worker process
-                env={"OMP_NUM_THREADS": "1"}))
+                env={"OMP_NUM_THREADS": "1", "OPENCV_FOR_THREADS_NUM": "1"}))
             client = stack.enter_context(distributed.Client(cluster, timeout=timeout))
         ex = ClusterExecutor(client)
         try:

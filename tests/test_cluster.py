@@ -121,6 +121,37 @@ def test_cli_warp_with_two_workers_end_to_end(wet, tmp_path, run_cli):
     assert code == 2 and "not both" in err
 
 
+def _tif(path: str) -> np.ndarray:
+    from bathywarp.core.io_geotiff import read_geotiff
+
+    return read_geotiff(path).data
+
+
+def test_dsm_and_correct_on_a_running_scheduler(wet, cluster, tmp_path, run_cli):
+    """--scheduler ADDRESS (here the fixture's scheduler): dsm and correct give the embedded outputs, and a
+    correct run made on the cluster is resumed by the embedded one (the executor is not a setting)."""
+    root = wet[0]
+    address = cluster.client.scheduler.address
+    blk = ["--images", f"{root}/photos", "--cameras", f"{root}/colmap"]
+    for name, extra in (("a.tif", ["--threads", "2"]), ("b.tif", ["--scheduler", address])):
+        code, _, err = run_cli("dsm", *blk, "--z-range", *map(str, Z_RANGE), "--out", str(tmp_path / name), *extra)
+        assert code == 0, err
+    assert np.array_equal(_tif(str(tmp_path / "a.tif")), _tif(str(tmp_path / "b.tif")), equal_nan=True)
+
+    corr = ["correct", *blk, "--dsm", f"{root}/truth.tif", "--water-level", "0", "--ior", str(N),
+            "--iterations", "1", "--z-range", *map(str, Z_RANGE), "--reorient", "none", "--json"]
+    code, _, err = run_cli(*corr, "--out", str(tmp_path / "ra"), "--threads", "2")
+    assert code == 0, err
+    code, _, err = run_cli(*corr, "--out", str(tmp_path / "rb"), "--scheduler", address)
+    assert code == 0, err
+    for k in ("iter_00", "iter_01"):
+        assert np.array_equal(_tif(str(tmp_path / "ra" / k / "dsm.tif")), _tif(str(tmp_path / "rb" / k / "dsm.tif")),
+                              equal_nan=True)
+    assert _hashes(str(tmp_path / "ra" / "iter_01" / "images")) == _hashes(str(tmp_path / "rb" / "iter_01" / "images"))
+    code, _, err = run_cli(*corr, "--out", str(tmp_path / "rb"), "--threads", "2")     # resumed, not refused
+    assert code == 0, err
+
+
 def test_a_cluster_lost_midway_resumes_to_the_same_photos(wet, tmp_path):
     pytest.importorskip("distributed")
     import distributed
