@@ -25,7 +25,10 @@ true model) and the final seabed RMSE and mean error. The block ``coast60_sliver
 has land only along one edge, so that the far strip's photos see no land;
 ``coast60_cross`` adds a cross strip at right angles to the others.
 
+``--water river`` and ``--water waves`` run the water surface's rows (bench/river.py, bench/waves.py).
+
 Usage: python bench/accuracy.py [--work DIR] [--quick] [--iterations K] [--blocks NAME ...] [--poses true|sfm]
+       python bench/accuracy.py --water river|waves [--work DIR] [-- their flags]
 """
 from __future__ import annotations
 
@@ -267,7 +270,22 @@ def main() -> None:
     ap.add_argument("--poses", choices=("true", "sfm"), default="true",
                     help="true: every method on the true poses; sfm: the loop on poses from plain SfM "
                          "(none, ba, retriangulate) beside the true poses, with pose errors")
-    args = ap.parse_args()
+    ap.add_argument("--water", choices=("river", "waves"),
+                    help="the water surface's rows instead: river (bench/river.py: the fitted tilted surface "
+                         "against horizontal levels on a river reach) or waves (bench/waves.py: each method "
+                         "at wave amplitudes 0, 0.05, 0.10, 0.20 m, glint masked and kept); WORK/river or "
+                         "WORK/waves; their own flags after --")
+    args, rest = ap.parse_known_args()
+    if args.water:
+        import runpy
+        import sys
+
+        script = os.path.join(os.path.dirname(os.path.abspath(__file__)), f"{args.water}.py")
+        sys.argv = [script, "--work", os.path.join(args.work, args.water), *[a for a in rest if a != "--"]]
+        runpy.run_path(script, run_name="__main__")
+        return
+    if rest:
+        ap.error(f"unrecognized arguments: {' '.join(rest)}")
     blocks = args.blocks or (list(SFM_BLOCKS) if args.poses == "sfm" else [b for b in BLOCKS if b not in SFM_BLOCKS[1:]])
     results = []
     for name in blocks:
