@@ -27,7 +27,7 @@ from collections import OrderedDict
 from concurrent.futures import Executor, Future
 from typing import Any, Callable, Iterator
 
-from .errors import SettingsError
+from .errors import BathywarpError, SettingsError
 
 #: The one line a cluster option gives without Dask.
 NEEDS_DASK = "needs Dask: pip install 'bathywarp[dask]'"
@@ -79,7 +79,12 @@ class ClusterExecutor(Executor):
         return max(1, sum(int(w.get("nthreads", 1)) for w in info.get("workers", {}).values()))
 
     def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
-        self._inner.shutdown(wait=wait)
+        if getattr(self.client, "status", None) in ("closing", "closed"):
+            return                               # the cluster went first: nothing left to cancel
+        try:
+            self._inner.shutdown(wait=wait)
+        except lost_errors():
+            pass
 
 
 def _takes_n_workers(client: Any) -> bool:
@@ -165,10 +170,33 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
                 n_workers=int(workers), threads_per_worker=1, processes=True, dashboard_address=":0",
                 worker_dashboard_address=None, silence_logs=40,
                 # one BLAS/OpenMP thread per single-threaded worker process
-                env={"OMP_NUM_THREADS": "1", "OPENCV_FOR_THREADS_NUM": "1"}))
+                env={"OMP_NUM_THREADS": "1"}))
             client = stack.enter_context(distributed.Client(cluster, timeout=timeout))
         ex = ClusterExecutor(client)
         try:
             yield ex
+        except lost_errors() as exc:
+            raise BathywarpError(LOST + f" ({type(exc).__name__}: {exc})") from exc
         finally:
             ex.shutdown(wait=False)
+
+
+#: The line a run gives when its cluster went away under it.
+LOST = ("the Dask cluster was lost during the run (scheduler or workers gone): the finished photos are kept; "
+        "rerun the same command to resume")
+
+
+def lost_errors() -> tuple[type[BaseException], ...]:
+    """What a task's future raises when its cluster went away (not the task's own exception)."""
+    import concurrent.futures
+
+    errors: list[type[BaseException]] = [concurrent.futures.CancelledError]
+    distributed = _distributed()
+    if distributed is not None:
+        errors += [getattr(distributed, n) for n in ("KilledWorker",) if hasattr(distributed, n)]
+        for module, name in (("distributed.comm.core", "CommClosedError"), ("distributed.client", "ClosedClientError")):
+            try:
+                errors.append(getattr(__import__(module, fromlist=[name]), name))
+            except (ImportError, AttributeError):
+                pass
+    return tuple(errors)

@@ -154,28 +154,24 @@ def test_dsm_and_correct_on_a_running_scheduler(wet, cluster, tmp_path, run_cli)
 
 def test_a_cluster_lost_midway_resumes_to_the_same_photos(wet, tmp_path):
     pytest.importorskip("distributed")
-    import distributed
-
-    from bathywarp.core.cluster import ClusterExecutor
+    from bathywarp.core.cluster import LOST, open_cluster
+    from bathywarp.core.errors import BathywarpError
 
     root, block, truth = wet
     ref = _warp(block, truth, str(tmp_path / "ref"), threads=2)
     out = str(tmp_path / "lost")
-    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
-                                       silence_logs=50)
-    client = distributed.Client(cluster)
-    seen = []
+    with pytest.raises(BathywarpError, match="rerun the same command") as err:
+        with open_cluster(workers=2) as ex:
+            seen = []
 
-    def lose(done: int, total: int, msg: str) -> None:     # the whole cluster goes after two photos
-        seen.append(done)
-        if len(seen) == 2:
-            client.close()
-            cluster.close()
+            def lose(done: int, total: int, msg: str) -> None:     # the whole cluster goes after two photos
+                seen.append(done)
+                if len(seen) == 2:
+                    ex.client.cluster.close()
+                    ex.client.close()
 
-    with pytest.raises(Exception):
-        _warp(block, truth, out, executor=ClusterExecutor(client), progress=lose)
-    client.close()
-    cluster.close()
+            _warp(block, truth, out, executor=ex, progress=lose)
+    assert str(err.value).startswith(LOST)
     kept = _hashes(out)
     assert 2 <= len(kept) < len(block.images)
     # the rerun (embedded here; a new cluster the same) keeps the finished photos and warps the rest
