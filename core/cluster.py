@@ -166,11 +166,16 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
             except (OSError, TimeoutError) as exc:
                 raise SettingsError(f"--scheduler {scheduler}: no Dask scheduler answers there ({exc})") from exc
         else:
-            cluster = stack.enter_context(distributed.LocalCluster(
-                n_workers=int(workers), threads_per_worker=1, processes=True, dashboard_address=":0",
-                worker_dashboard_address=None, silence_logs=40,
-                # one BLAS/OpenMP thread per single-threaded worker process
-                env={"OMP_NUM_THREADS": "1"}))
+            import dask
+
+            # Dask's default environment for worker processes, less MALLOC_TRIM_THRESHOLD_ (set, it makes
+            # every large numpy temporary a fresh mmap: the matching ran about 15 % slower); one BLAS thread.
+            environ = {k: v for k, v in dict(dask.config.get("distributed.nanny.pre-spawn-environ", {})).items()
+                       if k != "MALLOC_TRIM_THRESHOLD_"}
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+                cluster = stack.enter_context(distributed.LocalCluster(
+                    n_workers=int(workers), threads_per_worker=1, processes=True, dashboard_address=":0",
+                    worker_dashboard_address=None, silence_logs=40))
             client = stack.enter_context(distributed.Client(cluster, timeout=timeout))
         ex = ClusterExecutor(client)
         try:
