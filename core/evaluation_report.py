@@ -62,7 +62,7 @@ def evaluate_all(dsms: list[str], run: str | None, checkpoints: str | None, refe
             _check_crs(dsm, ref, "the reference raster", reference, allow_crs_mismatch)
             r["raster"] = against_raster(dsm, ref, water_level)
         if reference_cloud:
-            r["cloud"] = against_cloud(dsm, iter_cloud(reference_cloud), water_level)
+            r["cloud"] = against_cloud(dsm, iter_cloud(reference_cloud, crs=dsm.crs), water_level)
         res["dsms"][name] = r
     if report:
         _write(report, res, rasters, cps, ref)

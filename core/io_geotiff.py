@@ -80,10 +80,11 @@ def _geokeys(tags: dict) -> dict[int, int]:
 
 
 def epsg_of(crs: str | None) -> int | None:
-    """EPSG code of a CRS string like ``EPSG:32634``; None otherwise."""
+    """EPSG code of a CRS string like ``EPSG:32634`` (of a compound ``EPSG:32634+3855``, the horizontal
+    code); None otherwise."""
     if not crs:
         return None
-    m = re.fullmatch(r"\s*EPSG:(\d+)\s*", crs, flags=re.IGNORECASE)
+    m = re.fullmatch(r"\s*EPSG:(\d+)(?:\s*\+\s*\d+)?\s*", crs, flags=re.IGNORECASE)
     return int(m.group(1)) if m else None
 
 
