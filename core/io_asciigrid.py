@@ -47,7 +47,24 @@ def read_ascii_grid(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_C
     nodata = header.get("nodata_value")
     if nodata is None and not np.all(np.isfinite(data)):
         raise InputError(path, "grid contains NaN or inf and declares no NODATA_value")
-    return Raster(data, x0, yll + rows * cell, cell, cell, nodata=nodata)
+    return Raster(data, x0, yll + rows * cell, cell, cell, nodata=nodata, crs=prj_crs(path))
+
+
+def prj_crs(path: str) -> str | None:
+    """The CRS of the ``.prj`` (ESRI WKT) beside a grid, as ``EPSG:n`` or WKT (pyproj); None without one."""
+    prj = os.path.splitext(path)[0] + ".prj"
+    if not os.path.isfile(prj):
+        return None
+    with open(prj, encoding="utf-8", errors="replace") as fh:
+        text = fh.read().strip()
+    if not text:
+        return None
+    from .crs import crs_string
+
+    try:
+        return crs_string(text)
+    except SettingsError as exc:
+        raise InputError(prj, f"the .prj beside the grid cannot be read ({exc})") from None
 
 
 def _read_header(lines: Iterator[str], path: str) -> tuple[dict[str, float], str, int]:
@@ -90,3 +107,8 @@ def write_ascii_grid(raster: Raster, path: str | os.PathLike[str], nodata: float
         fh.write(f"ncols {cols}\nnrows {rows}\nxllcorner {raster.x0!r}\n"
                  f"yllcorner {raster.y0 - rows * raster.dy!r}\ncellsize {raster.dx!r}\nNODATA_value {nodata!r}\n")
         np.savetxt(fh, np.where(np.isfinite(raster.data), raster.data, nodata), fmt="%.6f")
+    if raster.crs:
+        from .crs import parse_crs
+
+        with atomic_path(os.path.splitext(path)[0] + ".prj", ".prj") as tmp, open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(parse_crs(raster.crs).to_wkt(version="WKT1_ESRI"))

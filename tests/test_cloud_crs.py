@@ -46,3 +46,19 @@ def test_las_in_another_crs_is_reprojected_onto_the_dsm(tmp_path):
 
 def test_compound_codes_tag_geotiffs_with_their_horizontal_part():
     assert epsg_of("EPSG:32633+3855") == 32633 and epsg_of("EPSG:32633") == 32633 and epsg_of("WKT") is None
+
+
+def test_ascii_grid_reads_and_writes_its_prj(tmp_path):
+    from bathywarp.core.io_asciigrid import read_ascii_grid, write_ascii_grid
+
+    r = Raster(np.arange(12.0).reshape(3, 4), 500_000.0, 4_000_000.0, 2.0, 2.0, crs="EPSG:32633")
+    write_ascii_grid(r, str(tmp_path / "g.asc"))
+    assert "UTM_Zone_33N" in (tmp_path / "g.prj").read_text()          # ESRI WKT beside the grid
+    assert read_ascii_grid(str(tmp_path / "g.asc")).crs == "EPSG:32633"
+    (tmp_path / "g.prj").unlink()
+    assert read_ascii_grid(str(tmp_path / "g.asc")).crs is None
+    (tmp_path / "g.prj").write_text("not a crs")
+    from bathywarp.core.errors import InputError
+
+    with pytest.raises(InputError, match="g.prj"):
+        read_ascii_grid(str(tmp_path / "g.asc"))
