@@ -20,6 +20,37 @@ from .raster import Raster
 DSM_SUFFIXES = (".tif", ".tiff", ".asc", ".ply", ".xyz", ".txt", ".csv")
 
 
+def reproject_block(block: Block, target: object, source: str | None = None) -> Block:
+    """``block`` (projected coordinates with heights, ``block.crs``) in the projected CRS ``target``:
+    camera centres through pyproj, each world-from-camera rotation carried by the map's local rotation
+    at its centre (:func:`~bathywarp.core.crs.map_rotations`), a new origin. As it is when either CRS
+    is unknown, they agree, or ``target`` is not projected (a geographic DSM is no working frame).
+    Exact to the map's scale distortion (a few 1e-4 between UTM zones)."""
+    if not block.crs or target is None or not block.images:
+        return block
+    from . import crs as crsmod
+    from .camera import Pose
+
+    try:
+        src, dst = crsmod.parse_crs(block.crs, "the model's CRS"), crsmod.parse_crs(target)
+    except SettingsError as exc:
+        raise InputError(source or block.source, f"cannot reproject the cameras: {exc}") from None
+    code_s, code_d = crsmod.epsg_of(src), crsmod.epsg_of(dst)
+    if src == dst or (code_s is not None and code_s == code_d) or not crsmod._horizontal(dst).is_projected \
+            or not crsmod._horizontal(src).is_projected:
+        return block
+    world = block.centres + block.origin
+    tr = crsmod.transformer(src, dst)
+    centres = crsmod.transform_points(world, src, dst, tr=tr)
+    rots = crsmod.map_rotations(world, src, dst, step=1.0, tr=tr)
+    origin = crsmod.block_origin(centres)
+    images = [replace(im, pose=Pose(rots[i] @ im.pose.rotation, centres[i] - origin))
+              for i, im in enumerate(block.images)]
+    name = crsmod.crs_string(dst)
+    note = f"cameras reprojected from {src.name} to {dst.name} (pyproj; rotations by the map's local rotation)"
+    return Block(block.cameras, images, origin, name, block.source, list(block.notes) + [note])
+
+
 def load_cameras(path: str | os.PathLike[str], photos: str | os.PathLike[str] | None = None,
                  crs: object = None, dsm_crs: object = None) -> Block:
     """A COLMAP model folder (binary or text, or a folder holding ``sparse/0``), a Metashape XML, or an
@@ -31,7 +62,9 @@ def load_cameras(path: str | os.PathLike[str], photos: str | os.PathLike[str] | 
     the chunk's own when projected, else the UTM zone of the block's centre
     (:func:`~bathywarp.core.io_metashape.read_metashape_xml`); so is an OpenSfM topocentric
     reconstruction, the ODM project's CRS serving as the chunk's
-    (:func:`~bathywarp.core.io_opensfm.read_opensfm`). COLMAP models keep their CRS.
+    (:func:`~bathywarp.core.io_opensfm.read_opensfm`). A COLMAP model whose georeference names
+    a projected CRS is taken into ``crs``, else into ``dsm_crs`` when projected and different
+    (:func:`reproject_block`).
     """
     path = os.fspath(path)
     if os.path.isdir(path):
@@ -43,7 +76,7 @@ def load_cameras(path: str | os.PathLike[str], photos: str | os.PathLike[str] | 
             raise InputError(path, "folder holds no COLMAP model (cameras/images .bin or .txt) nor OpenSfM "
                              "reconstruction (reconstruction.json, opensfm/reconstruction.json)")
         else:
-            block = read_colmap(model)
+            block = reproject_block(read_colmap(model), crs if crs is not None else dsm_crs, model)
     elif os.path.isfile(path) and path.lower().endswith(".xml"):
         if not is_metashape_xml(path):
             raise InputError(path, "XML is not a Metashape camera export (<document><chunk>...)")

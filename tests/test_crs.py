@@ -423,3 +423,39 @@ def test_ecef_heights_and_distances_against_pyproj(tmp_path, truth):
             h = 0.5 * (got[i, 2] + got[j, 2])
             on_ellipsoid = np.sqrt(max(d_ecef ** 2 - dz ** 2, 0.0)) * 6_371_000.0 / (6_371_000.0 + h)
             assert horizontal == pytest.approx(on_ellipsoid * 0.5 * (k[i] + k[j]), rel=2e-6), (i, j)
+
+
+def test_colmap_model_reprojected_into_the_dsms_crs(tmp_path):
+    """A COLMAP model in UTM 33N taken into UTM 34N (about 3 degrees of convergence here): ground points
+    reprojected by pyproj land on the same pixels to the maps' scale difference."""
+    from bathywarp.core.camera import Camera, Pose, project
+    from bathywarp.core.block import Block, BlockImage
+    from bathywarp.core.io_colmap import write_colmap
+
+    e0, n0 = 700_000.0, 4_800_000.0
+    cam = Camera("PINHOLE", 1000, 750, np.array([800.0, 800.0, 500.0, 375.0]))
+    rng = np.random.default_rng(4)
+    images = [BlockImage(f"IMG_{k}.png", 1, Pose(_rot(rng.uniform(-np.pi, np.pi), rng.normal(0, 0.05),
+                                                     rng.normal(0, 0.05)),
+                                                np.array([40.0 * k, 10.0 * (k % 2), 60.0])))
+              for k in range(4)]
+    block = Block({1: cam}, images, np.array([e0, n0, 0.0]), "EPSG:32633")
+    write_colmap(block, str(tmp_path / "m"))
+    moved = load_cameras(str(tmp_path / "m"), dsm_crs="EPSG:32634")
+    assert moved.crs == "EPSG:32634" and any("reprojected" in n for n in moved.notes)
+    assert load_cameras(str(tmp_path / "m"), dsm_crs="EPSG:4326").crs == "EPSG:32633"    # geographic: kept
+    assert load_cameras(str(tmp_path / "m"), dsm_crs="EPSG:32633").origin.tolist() == [e0, n0, 0.0]
+    ground = np.column_stack([rng.uniform(-40, 160, 400), rng.uniform(-50, 60, 400), rng.uniform(-5, 2, 400)])
+    there = crs.transform_points(ground + block.origin, "EPSG:32633", "EPSG:32634") - moved.origin
+    worst = 0.0
+    for a, b in zip(block.images, moved.images):
+        pa, pb = project(cam, a.pose, ground), project(cam, b.pose, there)
+        inside = (pa[:, 0] > 0) & (pa[:, 0] < 1000) & (pa[:, 1] > 0) & (pa[:, 1] < 750)
+        worst = max(worst, float(np.max(np.linalg.norm(pa[inside] - pb[inside], axis=1))))
+    k33 = pyproj.Proj("EPSG:32633").get_factors(*crs.transform_points(block.origin, "EPSG:32633", "EPSG:4979")[0, :2])
+    k34 = pyproj.Proj("EPSG:32634").get_factors(*crs.transform_points(block.origin, "EPSG:32633", "EPSG:4979")[0, :2])
+    ratio = abs(k34.meridional_scale / k33.meridional_scale - 1.0)
+    # the maps' scales differ by `ratio` horizontally, not vertically: a ray tilted by up to ~40 degrees
+    # over up to 65 m of height sees that as at most ratio x 65 m x 800 px / 60 m
+    print(f"reprojected 33N -> 34N: worst pixel change {worst:.4f} px, scale ratio {ratio:.2e}")
+    assert worst < max(0.05, 2.0 * ratio * 65.0 * 800.0 / 60.0), (worst, ratio)

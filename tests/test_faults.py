@@ -412,21 +412,32 @@ def test_the_plain_loop_needs_no_scipy(blk, tmp_path):
 
 
 def test_dsm_and_cameras_in_different_crss(blk, tmp_path, run_cli):
-    """A DSM in another EPSG code than the cameras is refused naming both; one without a CRS gets a note."""
+    """A DSM in another EPSG code than the cameras is refused naming both where the cameras cannot follow it;
+    one without a CRS gets a note; a COLMAP model is reprojected into the --dsm's CRS."""
     import shutil
+    from dataclasses import replace
 
+    from bathywarp.core.checks import check_same_crs
+    from bathywarp.core.errors import InputError
+    from bathywarp.core.io_colmap import read_colmap
     from bathywarp.core.io_geotiff import write_geotiff as write
     from bathywarp.core.loaders import load_dsm
 
     model = tmp_path / "georef"
     shutil.copytree(f"{blk}/colmap", model)
-    (model / "bathywarp_georef.json").write_text(json.dumps({"origin": [0, 0, 0], "crs": "EPSG:32633"}))
+    (model / "bathywarp_georef.json").write_text(json.dumps({"origin": [500000, 4800000, 0], "crs": "EPSG:32633"}))
     truth = load_dsm(f"{blk}/truth.tif")
-    from dataclasses import replace
-
+    with pytest.raises(InputError, match="EPSG:32634 but the cameras in EPSG:32633.*--crs EPSG:32634"):
+        check_same_crs(replace(truth, crs="EPSG:32634"), read_colmap(str(model)), "ref.tif")
     write(replace(truth, crs="EPSG:32634"), str(tmp_path / "utm34.tif"))
     args = ["--images", f"{blk}/photos", "--cameras", str(model), "--water-level", "0", "--ior", "1.34"]
     code, _, err = run_cli("warp", *args, "--dsm", str(tmp_path / "utm34.tif"), "--out", str(tmp_path / "w"))
-    assert code == 2 and "EPSG:32634" in err and "EPSG:32633" in err and "--crs EPSG:32634" in err, err
+    assert code == 2 and "apart" in err and "EPSG:32634" in err, err     # reprojected: now far from that DSM
     code, _, err = run_cli("warp", *args, "--dsm", f"{blk}/truth.tif", "--out", str(tmp_path / "w2"))
+    assert code == 2 and "does not overlap" in err, err                     # the DSM's numbers are local
+    local = tmp_path / "local"
+    shutil.copytree(f"{blk}/colmap", local)
+    (local / "bathywarp_georef.json").write_text(json.dumps({"origin": [0, 0, 0], "crs": "EPSG:32633"}))
+    code, _, err = run_cli("warp", "--images", f"{blk}/photos", "--cameras", str(local), "--water-level", "0",
+                           "--ior", "1.34", "--dsm", f"{blk}/truth.tif", "--out", str(tmp_path / "w3"))
     assert code == 0 and "the cameras name EPSG:32633 and the DSM no CRS" in err, err
