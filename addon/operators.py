@@ -458,12 +458,11 @@ class BATHYWARP_OT_orient_photos(_Orientation, bpy.types.Operator):
         if not s.positions_path:
             raise BathywarpError("choose the camera positions: a CSV of name,x,y,z[,sigma]")
         inp = convert.OrientationInputs(context.scene, "oriented_dir")      # says so when scipy is missing
-        from ..core.adjust import position_priors, read_positions
+        from ..core.adjust import read_positions
         from ..core.outputs import check_output
         from ..core.refraction import check_ior
-        from ..core.reorient import check_water, reorient, update_reconstruction, write_model
+        from ..core.reorient import adjust_model, check_water, write_model
         from ..core.sfm import SfmSettings, load_calibration, run_sfm
-        from ..core.tracks import tracks_from_reconstruction
 
         water = inp.refraction
         n = check_ior(inp.ior) if water else None
@@ -483,11 +482,8 @@ class BATHYWARP_OT_orient_photos(_Orientation, bpy.types.Operator):
             outcome = {"sfm": res.summary, "notes": res.notes,
                        "residuals": dict(zip(res.similarity.names, res.similarity.residuals.tolist()))}
             if water:
-                check_water(block.centres, block.names, inp.water_level)
-                tracks = tracks_from_reconstruction(rec, block, sigma=inp.pixel_sigma)
-                pos, sig = position_priors(block, positions, inp.position_sigma)
-                ro = reorient(block, tracks, inp.water_level, n, pos, sig, adjust_settings, progress=progress)
-                update_reconstruction(rec, ro, tracks)
+                ro = adjust_model(rec, block, inp.water_level, n, positions, inp.position_sigma, adjust_settings,
+                                  inp.pixel_sigma, progress=progress)
                 outcome["reorient"] = ro.summary
             _stop_if(cancelled)
             write_model(rec, inp.out, block.origin, block.crs, oriented_by="sfm+refraction" if water else "sfm")

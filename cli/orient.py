@@ -188,11 +188,10 @@ def _horizontal_only(args: argparse.Namespace, block, needed: bool = True) -> No
 
 
 def _run_sfm(args: argparse.Namespace) -> dict:
-    from ..core.adjust import position_priors, read_positions
+    from ..core.adjust import read_positions
     from ..core.progress import ProgressBar
-    from ..core.reorient import check_water, reorient, update_reconstruction, write_model
+    from ..core.reorient import adjust_model, check_water, write_model
     from ..core.sfm import SfmSettings, load_calibration, run_sfm
-    from ..core.tracks import tracks_from_reconstruction
 
     _horizontal_only(args, None, needed=False)
     water = args.water_level is not None
@@ -213,11 +212,8 @@ def _run_sfm(args: argparse.Namespace) -> dict:
     rec, block = res.reconstruction, res.block
     out = {"sfm": res.summary}
     if water:
-        check_water(block.centres, block.names, args.water_level)
-        tracks = tracks_from_reconstruction(rec, block, sigma=args.pixel_sigma)
-        pos, sig = position_priors(block, positions, args.position_sigma)
-        ro = reorient(block, tracks, args.water_level, n, pos, sig, adjust_settings)
-        update_reconstruction(rec, ro, tracks)
+        ro = adjust_model(rec, block, args.water_level, n, positions, args.position_sigma, adjust_settings,
+                          args.pixel_sigma)
         out["reorient"] = ro.summary
     write_model(rec, args.out, block.origin, block.crs, oriented_by="sfm+refraction" if water else "sfm")
     if not args.json:

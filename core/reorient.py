@@ -137,6 +137,20 @@ def update_reconstruction(rec: pycolmap.Reconstruction, result: ReorientResult, 
             rec.delete_point3D(pid)
 
 
+def adjust_model(rec: pycolmap.Reconstruction, block: Block, water_level: float, ior: float, positions: dict,
+                 position_sigma: float = DEFAULT_POSITION_SIGMA, settings: AdjustSettings = REORIENT_SETTINGS,
+                 pixel_sigma: float = 1.0, progress: Progress | None = None) -> ReorientResult:
+    """A fresh SfM model (``rec`` and its ``block``) adjusted through the water on its own tie points, against
+    the camera ``positions`` (:func:`.adjust.read_positions`), and put back into ``rec``: the one
+    implementation behind ``bathywarp sfm --water-level`` and the add-on's *Orient Photos*."""
+    check_water(block.centres, block.names, water_level)
+    tracks = tracks_from_reconstruction(rec, block, sigma=pixel_sigma)
+    pos, sig = position_priors(block, positions, position_sigma)
+    result = reorient(block, tracks, water_level, ior, pos, sig, settings, progress=progress)
+    update_reconstruction(rec, result, tracks)
+    return result
+
+
 def write_model(rec: pycolmap.Reconstruction, path: str | os.PathLike[str], origin: ArrayLike = (0.0, 0.0, 0.0),
                 crs: str | None = None, oriented_by: str | None = None) -> None:
     """Write ``rec`` (binary) and its georeference (``bathywarp_georef.json``) as the folder ``path``.

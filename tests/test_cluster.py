@@ -25,15 +25,9 @@ from bathywarp.core.photowarp import warp_block
 from bathywarp.core.raycast import RaycastGrid
 from bathywarp.core.surface import WaterSurface
 from bathywarp.sim.analytic import render_block
-from bathywarp.sim.scene import FlightPlan, make_survey
+from bathywarp.sim.scene import make_survey
 
-N = 1.34
-Z_RANGE = (-6.5, 3.5)
-
-
-def _plan() -> FlightPlan:
-    return FlightPlan(height=60.0, overlap=80.0, sidelap=60.0, strips=2, photos_per_strip=4, focal_mm=8.8,
-                      sensor_mm=13.2, width=320, height_px=240, water_level=0.0, attitude_sigma_deg=0.5, seed=3)
+from tests.test_matcher_and_loop_synthetic import N, Z_RANGE, _plan  # the same small analytic block
 
 
 @pytest.fixture(scope="module")
