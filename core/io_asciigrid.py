@@ -13,7 +13,8 @@ from .limits import DEFAULT_MAX_CELLS, check_cells
 from .raster import Raster
 
 _REQUIRED = ("ncols", "nrows", "cellsize")
-_HEADER_KEYS = {"ncols", "nrows", "xllcorner", "yllcorner", "xllcenter", "yllcenter", "cellsize", "nodata_value"}
+_HEADER_KEYS = {"ncols", "nrows", "xllcorner", "yllcorner", "xllcenter", "yllcenter", "cellsize", "nodata_value",
+                "dx", "dy"}
 
 
 def read_ascii_grid(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELLS) -> Raster:
@@ -26,6 +27,9 @@ def read_ascii_grid(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_C
         raise InputError(path, "ASCII grid does not exist")
     with open(path, encoding="ascii", errors="replace") as fh:
         header, first, lineno = _read_header(fh, path)
+        if "dx" in header or "dy" in header:   # GDAL's form for cells that are not square
+            raise InputError(path, f"DX {header.get('dx', '?')} / DY {header.get('dy', '?')} headers (cells that are "
+                             "not square) are not supported: resample the grid to square cells (one cellsize)")
         for key in _REQUIRED:
             if key not in header:
                 raise InputError(path, f"not an ESRI ASCII grid: header '{key}' is missing")
@@ -52,8 +56,9 @@ def read_ascii_grid(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_C
 
 def prj_crs(path: str) -> str | None:
     """The CRS of the ``.prj`` (ESRI WKT) beside a grid, as ``EPSG:n`` or WKT (pyproj); None without one."""
-    prj = os.path.splitext(path)[0] + ".prj"
-    if not os.path.isfile(prj):
+    base = os.path.splitext(path)[0]
+    prj = next((base + e for e in (".prj", ".PRJ", ".Prj") if os.path.isfile(base + e)), None)
+    if prj is None:
         return None
     with open(prj, encoding="utf-8", errors="replace") as fh:
         text = fh.read().strip()
@@ -64,7 +69,12 @@ def prj_crs(path: str) -> str | None:
     try:
         return crs_string(text)
     except SettingsError as exc:
-        raise InputError(prj, f"the .prj beside the grid cannot be read ({exc})") from None
+        if text.split(None, 1)[0].lower() == "projection":   # ArcInfo's older form: keyword lines, no WKT
+            why = ("it is the older ArcInfo form (Projection, Datum, Units, Parameters lines), not WKT: "
+                   "save it as ESRI WKT")
+        else:
+            why = " ".join(str(exc).split())   # pyproj's message quotes the whole file: one line
+        raise InputError(prj, f"the .prj beside the grid cannot be read ({why})") from None
 
 
 def _read_header(lines: Iterator[str], path: str) -> tuple[dict[str, float], str, int]:

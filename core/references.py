@@ -50,6 +50,7 @@ def iter_cloud(path: str, chunk: int = CHUNK, origin: NDArray[np.float64] | None
 
             if not (parse_crs(src) == parse_crs(crs) or (epsg_of(src) is not None and epsg_of(src) == epsg_of(crs))):
                 tr = transformer(src, crs)
+        count = 0
         try:
             with laspy.open(path) as reader:
                 for pts in reader.chunk_iterator(chunk):
@@ -58,9 +59,19 @@ def iter_cloud(path: str, chunk: int = CHUNK, origin: NDArray[np.float64] | None
                         from .crs import transform_points
 
                         xyz = transform_points(xyz, None, None, tr=tr)
+                    count += len(xyz)
                     yield xyz - o
         except (laspy.errors.LaspyException, OSError, ValueError) as exc:
             raise InputError(path, f"LAS/LAZ cannot be read ({exc})") from None
+        except BaseException as exc:
+            # lazrs (Rust) panics on some LAZ files, e.g. LASzip 1.2r0's variable-size chunks without a
+            # chunk table (pyo3's PanicException derives from BaseException, not Exception)
+            if type(exc).__name__ != "PanicException":
+                raise
+            raise InputError(path, f"LAZ cannot be decompressed by lazrs ({exc}); write it again with a "
+                             "current LASzip or PDAL, or give it as LAS") from None
+        if count == 0:
+            raise InputError(path, "LAS/LAZ has no points (point count 0): nothing to read")
         return
     if path.lower().endswith(".ply"):
         pts = read_points(path) - o          # binary PLY: one array read (24 bytes a point)
