@@ -12,7 +12,7 @@ the simulator's beach, 80 % / 60 % overlap, grey PNG) at a reduced size, 1000 x 
   timing wrappers this script puts round core functions in the child (the core is not edited):
   the ground's height range (``dsm.estimate_z_range``: SIFT on a few pairs), pair selection (``dsm.select_pairs``), rectification (``dsm.rectify``), matching
   (``dsm.match_pair``: SGM and its checks), triangulation (``dsm.triangulate_disparity``), fusion
-  (``dsm._fuse``), photo I/O (every ``cv2.imread/imwrite/imdecode/imencode``). Peak memory is
+  (``fusion.CellSpill`` and ``dsm.clean_and_fill``), photo I/O (every ``cv2.imread/imwrite/imdecode/imencode``). Peak memory is
   the child's ``ru_maxrss``.
 - **floor**: what any such loop must do, measured on the same photos in the same run: decode +
   identity ``cv2.remap`` + encode of every photo (once per warp pass), and bare
@@ -91,9 +91,14 @@ def child_correct(block: str, run: str, iterations: int, threads: int) -> dict:
                     acc[key] += time.perf_counter() - t
         return wrapper
 
-    for name, key in (("estimate_z_range", "z_range"), ("select_pairs", "pair_selection"), ("rectify", "rectification"), ("match_pair", "matching"),
-                      ("triangulate_disparity", "triangulation"), ("_fuse", "fusion")):
+    from bathywarp.core import fusion
+
+    for name, key in (("estimate_z_range", "z_range"), ("select_pairs", "pair_selection"), ("rectify", "rectification"),
+                      ("match_pair", "matching"), ("triangulate_disparity", "triangulation"),
+                      ("clean_and_fill", "fusion")):
         setattr(dsm, name, timed(getattr(dsm, name), key))
+    for name in ("add", "medians"):          # the spilled fusion (core/fusion.py) is fusion too
+        setattr(fusion.CellSpill, name, timed(getattr(fusion.CellSpill, name), "fusion"))
     for name in ("imread", "imwrite", "imdecode", "imencode"):
         setattr(cv2, name, timed(getattr(cv2, name), "photo_io"))
     code = main(["correct", "--images", os.path.join(block, "photos"), "--cameras", os.path.join(block, "colmap"),

@@ -7,21 +7,24 @@ index the matches are triangulated with refracted rays: the direct correction.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from .block import Block
-from .cluster import local, share
+from .cluster import local, share, slots
 from .camera import backproject, ground_points
 from .errors import InputError, SettingsError
+from .fusion import CellSpill
 from .glint import glint_mask, masked_share
 from .intersect import intersect_lines
 from .matcher import (MatchSettings, Pair, match_pair, rectify, rectifying_rotation,
@@ -31,6 +34,7 @@ from .progress import CancelCheck, Progress, check_cancel
 from .raster import Raster, group_median, grow_into
 from .stats import DsmStats
 from .surface import Surface, WaterSurface
+from .threads import budget, cpu_count, share_of
 
 
 @dataclass
@@ -178,11 +182,13 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
               z_range: tuple[float, float] | None = None, surface: Surface | None = None,
               ior: float | None = None, settings: MatchSettings = MatchSettings(), threads: int | None = None,
               progress: Progress | None = None, cancelled: CancelCheck | None = None,
-              executor: Executor | None = None) -> DsmResult:
+              executor: Executor | None = None, spill_dir: str | None = None) -> DsmResult:
     """Dense DSM of the block's photos (``block`` must have photo paths). See the module docstring.
 
     ``executor`` (see :mod:`.cluster`): where the pairs are matched, one task each (default: a pool of
-    ``threads`` threads here); the fusion always runs here."""
+    ``threads`` threads here). The pairs' cells are fused in bounded memory (:mod:`.fusion`): spilled by
+    tiles into a temporary folder in ``spill_dir`` (default the system's), reduced one tile at a time;
+    on ``executor`` too when ``spill_dir`` is given (it must then be storage the workers share)."""
     t0 = time.perf_counter()
     block.require_photos()
     (z_lo, z_hi), search = _search_heights(block, z_range, surface, ior)
@@ -200,44 +206,58 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
         raise InputError(block.source, "no pair of photos overlaps with a useful baseline")
     for im in block.images:             # every photo checked (header only) before any matching
         check_photo_size(im.path, block.camera_of(im))
-    n_threads = threads or min(4, os.cpu_count() or 1)
+    n_threads = threads or min(4, cpu_count())
+    inner = share_of(n_threads, min(n_threads, len(pairs)))
     gray = _GreyPhotos(block, scale, keep=2 * n_threads + 4, mask_glint=settings.mask_glint)
     geom = GridGeometry.of(grid)
 
     def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
         il, ir = block.images[pair.left], block.images[pair.right]
-        return _pair_cells(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose,
-                           _rect_depth_range(block, pair, search), scale, search, surface, ior, geom, settings,
-                           lambda: gray(pair.left), lambda: gray(pair.right))
+        with budget(inner):
+            return _pair_cells(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose,
+                               _rect_depth_range(block, pair, search), scale, search, surface, ior, geom, settings,
+                               lambda: gray(pair.left), lambda: gray(pair.right))
 
     order = sorted(range(len(pairs)), key=lambda k: (pairs[k].left, pairs[k].right))
     todo = [pairs[k] for k in order]
-    if executor is None:
-        with ThreadPoolExecutor(max_workers=n_threads) as pool:
-            results = _in_order(lambda pair: pool.submit(one, pair), todo, progress, cancelled)
-    else:
-        # One task per pair on the executor (a cluster: the workers read the photos themselves); the
-        # fusion below runs here, on the pairs in the same order, so the DSM is the embedded one to the bit.
-        water = share(executor, surface)
+    n_points = 0
+    with contextlib.ExitStack() as stack:
+        spill = stack.enter_context(CellSpill(grid.shape, spill_dir))
+        if executor is None:
+            pool = stack.enter_context(ThreadPoolExecutor(max_workers=n_threads))
+            window = 2 * n_threads
 
-        def submit(pair: Pair):
-            il, ir = block.images[pair.left], block.images[pair.right]
-            return executor.submit(match_task, block.camera_of(il), il.path, il.pose, block.camera_of(ir),
-                                   ir.path, ir.pose, _rect_depth_range(block, pair, search), scale, search, water,
-                                   ior, geom, settings)
-        full = _in_order(submit, todo, progress, cancelled)
-        for pair, r in zip(todo, full):
-            for side, k in ((0, pair.left), (1, pair.right)):
-                if side in r[3]:
-                    gray.glint_share[k] = r[3][side]
-        results = [r[:3] for r in full]
-    data, n_out, n_fill = _fuse(results, grid)
+            def submit(pair: Pair):
+                return pool.submit(one, pair)
+        else:
+            # One task per pair on the executor (a cluster: the workers read the photos themselves); the
+            # pairs are fused in the same order, so the DSM is the embedded one to the bit.
+            water = share(executor, surface)
+            window = 2 * slots(executor, n_threads)
+
+            def submit(pair: Pair):
+                il, ir = block.images[pair.left], block.images[pair.right]
+                return executor.submit(match_task, block.camera_of(il), il.path, il.pose, block.camera_of(ir),
+                                       ir.path, ir.pose, _rect_depth_range(block, pair, search), scale, search,
+                                       water, ior, geom, settings)
+        for pair, r in _in_order(submit, todo, window, progress, cancelled):
+            spill.add(r[0], r[1])
+            n_points += r[2]
+            if len(r) > 3:
+                for side, k in ((0, pair.left), (1, pair.right)):
+                    if side in r[3]:
+                        gray.glint_share[k] = r[3][side]
+        gray.cache.clear()
+        # The tiles go to the cluster only when the spill lies in the run's folder (storage the workers share).
+        medians = spill.medians(executor if spill_dir is not None else None)
+    data, n_out, n_fill = clean_and_fill(medians, grid.cell)
+    del medians
     notes = [f"{n_out} outlier cells dropped, {n_fill} hole cells filled"]
     shares = {block.images[k].name: v for k, v in sorted(gray.glint_share.items())}
     if settings.mask_glint and any(shares.values()):
         notes.append(f"glint masked: {100 * max(shares.values()):.2f} % of a photo at most, "
                      f"{100 * float(np.mean(list(shares.values()))):.2f} % on average")
-    return DsmResult(grid.with_data(data), len(pairs), int(sum(r[2] for r in results)), time.perf_counter() - t0,
+    return DsmResult(grid.with_data(data), len(pairs), n_points, time.perf_counter() - t0,
                      notes, shares if settings.mask_glint else {})
 
 
@@ -301,8 +321,9 @@ def match_task(cam_l, path_l: str, pose_l, cam_r, path_r: str, pose_r, depth: tu
             return img
         return load
 
-    idx, z, n = _pair_cells(cam_l, pose_l, cam_r, pose_r, depth, scale, search, local(surface), ior, grid, settings,
-                            grey(path_l, cam_l, 0), grey(path_r, cam_r, 1))
+    with budget(1):                     # a task per worker thread
+        idx, z, n = _pair_cells(cam_l, pose_l, cam_r, pose_r, depth, scale, search, local(surface), ior, grid,
+                                settings, grey(path_l, cam_l, 0), grey(path_r, cam_r, 1))
     return idx, z, n, shares
 
 
@@ -371,29 +392,29 @@ class _GreyPhotos:
         return img
 
 
-def _in_order(submit, items: list, progress: Progress | None, cancelled: CancelCheck | None) -> list:
-    """``submit(item)`` (a future) for every item; results in order, progress after each, cancel between."""
-    results = []
-    futures = [submit(it) for it in items]
-    for done, fut in enumerate(futures, start=1):
-        if cancelled is not None and cancelled():
-            for f in futures:
-                f.cancel()
-            check_cancel(cancelled, "dense matching")
-        results.append(fut.result())
-        if progress is not None:
-            progress(done, len(items), f"pair {done}")
-    return results
-
-
-def _fuse(results: list, grid: Raster) -> tuple[NDArray[np.float64], int, int]:
-    """Every pair's cell medians fused by the median per cell, then cleaned and filled."""
-    idx = np.concatenate([r[0] for r in results])
-    z = np.concatenate([r[1] for r in results])
-    cells, med, _ = group_median(idx, z.astype(np.float64))
-    data = np.full(grid.shape[0] * grid.shape[1], np.nan)
-    data[cells] = med
-    return clean_and_fill(data.reshape(grid.shape), grid.cell)
+def _in_order(submit, items: list, window: int, progress: Progress | None,
+              cancelled: CancelCheck | None) -> Iterator[tuple]:
+    """(item, result) of ``submit(item)`` (a future) for every item, in order, at most ``window`` in flight
+    (what is kept waiting is bounded too); progress after each, cancel between."""
+    pending: deque = deque()
+    queue = deque(items)
+    done = 0
+    try:
+        while queue or pending:
+            while queue and len(pending) < max(1, window):
+                it = queue.popleft()
+                pending.append((it, submit(it)))
+            if cancelled is not None and cancelled():
+                check_cancel(cancelled, "dense matching")
+            it, fut = pending.popleft()
+            result = fut.result()
+            done += 1
+            if progress is not None:
+                progress(done, len(items), f"pair {done}")
+            yield it, result
+    finally:
+        for _, f in pending:
+            f.cancel()
 
 
 def _rect_depth_range(block: Block, pair: Pair, search: tuple[float, float]) -> tuple[float, float]:

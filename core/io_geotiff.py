@@ -53,6 +53,7 @@ from .atomic import atomic_path
 from .errors import InputError, SettingsError
 from .limits import DEFAULT_MAX_CELLS, check_cells
 from .raster import Raster
+from .threads import inner_threads
 
 _TAG_SCALE, _TAG_TIEPOINT, _TAG_TRANSFORM, _TAG_GEOKEYS, _TAG_NODATA = 33550, 33922, 34264, 34735, 42113
 _KEY_MODEL, _KEY_RASTER, _KEY_GEOGRAPHIC, _KEY_PROJECTED, _KEY_VERTICAL = 1024, 1025, 2048, 3072, 4096
@@ -334,7 +335,7 @@ def _segments(page: tifffile.TiffPage, band: int, out: np.ndarray) -> np.ndarray
             out[y:y + block.shape[0], x:x + block.shape[1]] = block
 
     fh = page.parent.filehandle
-    workers = min(page.maxworkers, len(wanted))
+    workers = min(page.maxworkers, inner_threads(), len(wanted))
     if workers < 2:
         for item in fh.read_segments(offsets, counts, indices=wanted, sort=True):
             decode(item)

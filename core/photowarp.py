@@ -32,6 +32,7 @@ from .progress import CancelCheck, Progress, check_cancel
 from .raycast import RaycastGrid
 from .runlock import clean_temporaries
 from .surface import WaterSurface
+from .threads import budget, cpu_count, share_of
 from .warp import forward_map, invert_map, warp_image
 
 
@@ -167,10 +168,12 @@ def output_paths(block: Block, out_dir: str, stats_dir: str) -> list[tuple[str, 
 
 
 def warp_task(camera, image: BlockImage, dsm: RaycastGrid, surface: WaterSurface, ior: float, out: str, meta: str,
-              key: str, settings: WarpSettings, source: str | None = None) -> dict:
+              key: str, settings: WarpSettings, source: str | None = None, threads: int = 1) -> dict:
     """One photo warped into ``out`` and its statistics written to ``meta``: the task of :func:`warp_block`,
-    in a thread here or on a cluster worker (top level and plain data, so it pickles)."""
-    st = {**warp_one(camera, image, local(dsm), local(surface), ior, out, settings, source), "key": key}
+    in a thread here or on a cluster worker (top level and plain data, so it pickles), with ``threads``
+    threads for its ray casting (:mod:`.threads`)."""
+    with budget(threads):
+        st = {**warp_one(camera, image, local(dsm), local(surface), ior, out, settings, source), "key": key}
     write_json(meta, st, indent=None, sort_keys=False)
     return st
 
@@ -208,7 +211,10 @@ def warp_block(block: Block, dsm: RaycastGrid, surface: WaterSurface, ior: float
     if progress is not None and done:
         progress(done, total, "resumed")
 
-    workers = slots(executor, threads or min(4, os.cpu_count() or 1))
+    total_threads = threads or min(4, cpu_count())
+    workers = slots(executor, total_threads)
+    # Threads for each photo's own work: a share of this pool's; one on a cluster (a task per worker thread).
+    inner = 1 if executor is not None else share_of(total_threads, min(workers, max(1, len(jobs))))
     pending: dict[Future, BlockImage] = {}
     queue = list(jobs)
     with contextlib.ExitStack() as stack:
@@ -219,7 +225,7 @@ def warp_block(block: Block, dsm: RaycastGrid, surface: WaterSurface, ior: float
             while queue and len(pending) < 2 * workers and not (cancelled is not None and cancelled()):
                 im, out, meta, key = queue.pop(0)
                 pending[pool.submit(warp_task, block.camera_of(im), im, grid, water, ior, out, meta, key,
-                                    settings, block.source)] = im
+                                    settings, block.source, inner)] = im
             if not pending:
                 break
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)

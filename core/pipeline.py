@@ -30,6 +30,7 @@ from .block import Block, BlockImage
 from .checks import check_block, check_overlap, crs_note, validate
 from .convergence import best_iteration, divergence, surface_change
 from .dsm import build_dsm, estimate_z_range
+from .fusion import clean_spills
 from .errors import InputError
 from .io_colmap import write_colmap
 from .io_geotiff import write_geotiff
@@ -290,7 +291,7 @@ def _provisional(run: _Run, provisional_dsm: Raster | None) -> Raster:
                 z_range = estimate_z_range(run.block)
             res = build_dsm(run.block, cell=run.settings.cell, z_range=z_range, settings=run.settings.match,
                             threads=run.settings.threads, progress=run.stage(0, "matching"), cancelled=run.cancelled,
-                            executor=run.executor)
+                            executor=run.executor, spill_dir=_spill_dir(f, 0))
             dsm0 = res.raster
             source = {"source": "embedded matcher, original photos", **asdict(res.stats())}
         if not dsm0.valid.any():
@@ -328,7 +329,7 @@ def _iteration(run: _Run, k: int, prev: Raster, resume_with: Raster | None) -> I
     if s.mode == "direct":
         res = build_dsm(run.block, grid=run.grid, cell=s.cell, z_range=run.z_range, surface=run.surface, ior=s.ior,
                         settings=s.match, threads=s.threads, progress=run.stage(k, "refracted matching"),
-                        cancelled=run.cancelled, executor=run.executor)
+                        cancelled=run.cancelled, executor=run.executor, spill_dir=_spill_dir(f, k))
         new, st.dsm = res.raster, asdict(res.stats())
     else:
         warped = _warp_iteration(run, k, prev, st)
@@ -349,6 +350,14 @@ def _iteration(run: _Run, k: int, prev: Raster, resume_with: Raster | None) -> I
     return st
 
 
+def _spill_dir(f: RunFolder, k: int) -> str:
+    """Iteration ``k``'s folder, emptied of what an interrupted fusion left there: the fusion spills into it."""
+    folder = f.iteration(k)
+    os.makedirs(folder, exist_ok=True)
+    clean_spills(folder)
+    return folder
+
+
 def _matched(run: _Run, k: int, warped: Block, prev: Raster, st: IterationStats) -> Raster:
     """The embedded matcher's DSM of iteration ``k``'s warped photos (over-relaxed when asked)."""
     s = run.settings
@@ -356,7 +365,7 @@ def _matched(run: _Run, k: int, warped: Block, prev: Raster, st: IterationStats)
     check_cancel(run.cancelled, "the DSM of the warped photos")
     res = build_dsm(warped, grid=run.grid, cell=s.cell, z_range=_widen(run.z_range, prev), settings=s.match,
                     threads=s.threads, progress=run.stage(k, "matching"), cancelled=run.cancelled,
-                    executor=run.executor)
+                    executor=run.executor, spill_dir=_spill_dir(run.folder, k))
     new, st.dsm = res.raster, asdict(res.stats())
     st.dsm_seconds = round(time.perf_counter() - t1, 2)
     if new.valid.any() and s.relaxation != 1.0:

@@ -14,7 +14,6 @@ DSM's footprint before hitting); NODATA (it reaches a nodata cell first).
 """
 from __future__ import annotations
 
-import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -25,6 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .errors import SettingsError
 from .raster import Raster, bilinear
+from .threads import inner_threads
 
 HIT, MISS, LEFT_GRID, NODATA = 0, 1, 2, 3
 STATUS_NAMES = {HIT: "hit", MISS: "miss", LEFT_GRID: "left the grid", NODATA: "hit nodata"}
@@ -101,8 +101,8 @@ class RaycastGrid:
                   threads: int | None = None) -> RayHits:
         """First intersection of each ray ``origin + t·direction`` (t ≥ 0) with the DSM.
 
-        Chunks of rays run on ``threads`` threads (default: the CPU count; numpy
-        releases the GIL in the array operations).
+        Chunks of rays run on ``threads`` threads (default: the current task's share,
+        :func:`~.threads.inner_threads`; numpy releases the GIL in the array operations).
         """
         o_all = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         d_all = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
@@ -116,7 +116,7 @@ class RaycastGrid:
             t_out[sl], status[sl] = self._intersect_chunk(np.ascontiguousarray(o_all[sl]),
                                                           np.ascontiguousarray(d_all[sl]))
 
-        cpus = threads or os.cpu_count() or 1
+        cpus = threads or inner_threads()
         chunk = max(1024, min(chunk, -(-n // cpus)))        # balanced over the threads
         starts = range(0, n, chunk)
         workers = min(cpus, len(starts))

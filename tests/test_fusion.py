@@ -1,0 +1,110 @@
+"""The DSM fusion in bounded memory (core/fusion.py): the same cells as fusing everything at once, and
+memory that does not grow with the pairs (a subprocess under an address-space cap, with the resource module)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+from bathywarp.core.fusion import CellSpill, clean_spills
+from bathywarp.core.raster import group_median
+
+
+def _pairs(rng: np.random.Generator, shape: tuple[int, int], n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` pairs' (flat cell index, float32 height) over footprints anywhere in the grid, edges included."""
+    rows, cols = shape
+    out = []
+    for _ in range(n):
+        r0, c0 = rng.integers(-40, rows - 20), rng.integers(-40, cols - 20)
+        h, w = rng.integers(20, 300, size=2)
+        rr, cc = np.mgrid[max(0, r0):min(rows, r0 + h), max(0, c0):min(cols, c0 + w)]
+        keep = rng.random(rr.size) < 0.8
+        idx = (rr.ravel() * cols + cc.ravel())[keep].astype(np.int64)
+        out.append((idx, (rng.normal(-3.0, 2.0, idx.size)).astype(np.float32)))
+    return out
+
+
+def test_tiled_fusion_equals_fusing_everything_at_once(tmp_path):
+    rng = np.random.default_rng(4)
+    shape = (700, 1100)                       # not a multiple of the tile: edge tiles are partial
+    pairs = _pairs(rng, shape, 60)
+    idx = np.concatenate([p[0] for p in pairs])
+    cells, med, _ = group_median(idx, np.concatenate([p[1] for p in pairs]).astype(np.float64))
+    expect = np.full(shape[0] * shape[1], np.nan)
+    expect[cells] = med
+    for tile in (128, 512, 4096):
+        with CellSpill(shape, str(tmp_path), tile=tile) as spill:
+            for p in reversed(pairs):         # order does not matter
+                spill.add(*p)
+            assert spill.entries == idx.size
+            got = spill.medians()
+            folder = spill.folder
+            assert os.listdir(folder)
+        assert not os.path.exists(folder), "the spill is removed at the end"
+        assert np.array_equal(got.ravel(), expect, equal_nan=True), tile
+
+
+def test_clean_spills_removes_what_an_interrupted_run_left(tmp_path):
+    spill = CellSpill((10, 10), str(tmp_path))
+    spill.add(np.array([3, 4]), np.array([1.0, 2.0], np.float32))
+    (tmp_path / "dsm.tif").write_bytes(b"kept")
+    clean_spills(str(tmp_path))
+    assert sorted(os.listdir(tmp_path)) == ["dsm.tif"]
+
+
+CAPPED = textwrap.dedent("""
+    import resource, sys
+    import numpy as np
+    from bathywarp.core.fusion import CellSpill
+    from bathywarp.core.raster import group_median
+
+    mode, folder, pairs = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    shape = (2000, 2000)                                 # 4 M cells: 32 MB of float64 heights
+    per_pair = 2_000_000                                 # 24 MB as int64 + float32, 384 MB over 16 pairs
+    cap = 400 << 20
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    used = int(open('/proc/self/statm').read().split()[0]) * resource.getpagesize()
+    resource.setrlimit(resource.RLIMIT_AS, (used + cap, hard))
+
+    def pair(k):
+        rng = np.random.default_rng(k)
+        return (rng.integers(0, shape[0] * shape[1], per_pair, dtype=np.int64),
+                rng.normal(0.0, 1.0, per_pair).astype(np.float32))
+
+    try:
+        if mode == "spill":
+            with CellSpill(shape, folder) as spill:
+                for k in range(pairs):
+                    spill.add(*pair(k))
+                data = spill.medians()
+        else:
+            got = [pair(k) for k in range(pairs)]
+            cells, med, _ = group_median(np.concatenate([g[0] for g in got]),
+                                         np.concatenate([g[1] for g in got]).astype(np.float64))
+            data = np.full(shape[0] * shape[1], np.nan)
+            data[cells] = med
+    except MemoryError:
+        print("MEMORY-ERROR")
+        raise SystemExit(3)
+    print("OK", int(np.isfinite(data).sum()), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+""")
+
+
+def _capped(mode: str, folder: str, pairs: int) -> subprocess.CompletedProcess:
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-c", CAPPED, mode, folder, str(pairs)], capture_output=True, text=True,
+                          env=env, timeout=600)
+
+
+def test_fusion_memory_stays_under_a_cap_as_the_pairs_grow(tmp_path):
+    # 16 pairs of 2 M cells each (32 M heights, 384 MB as they come) fused under a 400 MB address-space cap:
+    # the spilled fusion holds one pair and one tile at a time, so it fits; holding them all does not.
+    spill = _capped("spill", str(tmp_path), 16)
+    assert spill.returncode == 0, spill.stdout + spill.stderr[-2000:]
+    assert spill.stdout.split()[0] == "OK" and int(spill.stdout.split()[1]) > 3_500_000
+    whole = _capped("whole", str(tmp_path), 16)
+    assert whole.returncode == 3 and "MEMORY-ERROR" in whole.stdout, "the cap must bite on the unbounded way"
+    assert not [n for n in os.listdir(tmp_path) if n.startswith(".fusion-")]
