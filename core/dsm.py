@@ -121,16 +121,18 @@ def _cell_medians(points: NDArray[np.float64], grid: Raster) -> tuple[NDArray[np
     return cells, med.astype(np.float32)
 
 
-def _local_median(data: NDArray[np.float64], scale: int) -> NDArray[np.float64]:
+def _local_median(data: NDArray[np.float64], scale: int, base: float | None = None) -> NDArray[np.float64]:
     """A 5×5 median at ``scale``× coarser resolution (window ≈ 5·scale cells), NaN-tolerant.
 
     NaN cells are first given the mean of their valid 5×5 neighbours so they do not
-    pull the median; the result is brought back to full resolution bilinearly.
+    pull the median; the result is brought back to full resolution bilinearly. The heights are
+    taken relative to ``base`` (default their median) for float32's sake.
     """
     valid = np.isfinite(data)
     if not valid.any():
         return data.copy()
-    base = float(np.median(data[valid]))
+    if base is None:
+        base = float(np.median(data[valid]))
     x = np.where(valid, data - base, 0.0)
     w = cv2.boxFilter(valid.astype(np.float64), -1, (5, 5), normalize=False)
     m = cv2.boxFilter(x, -1, (5, 5), normalize=False)
@@ -138,28 +140,69 @@ def _local_median(data: NDArray[np.float64], scale: int) -> NDArray[np.float64]:
         filled = np.where(valid, x, np.where(w > 0, m / w, 0.0)).astype(np.float32)
     h, wd = data.shape
     if scale > 1:
-        small = cv2.resize(filled, (max(1, wd // scale), max(1, h // scale)), interpolation=cv2.INTER_AREA)
-        med = cv2.resize(cv2.medianBlur(small, 5), (wd, h), interpolation=cv2.INTER_LINEAR)
+        # Padded to whole coarse cells (the edge repeated): each coarse cell is exactly scale x scale cells,
+        # so a tile at an even offset coarsens as the whole grid does there.
+        ph, pw = -h % scale, -wd % scale
+        padded = cv2.copyMakeBorder(filled, 0, ph, 0, pw, cv2.BORDER_REPLICATE) if ph or pw else filled
+        small = cv2.resize(padded, ((wd + pw) // scale, (h + ph) // scale), interpolation=cv2.INTER_AREA)
+        med = cv2.resize(cv2.medianBlur(small, 5), (wd + pw, h + ph), interpolation=cv2.INTER_LINEAR)[:h, :wd]
     else:
         med = cv2.medianBlur(filled, 5)
     return med.astype(np.float64) + base
 
 
+#: clean_and_fill works on tiles of this many cells a side, each read with a margin of ``CLEAN_HALO`` cells
+#: (more than any island or hole it judges, and than its filters reach), so memory does not grow with the grid.
+CLEAN_TILE = 1024
+CLEAN_HALO = 128
+
+
 def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int = 64,
-                   min_island_cells: int = 100) -> tuple[NDArray[np.float64], int, int]:
+                   min_island_cells: int = 100, tile: int = CLEAN_TILE) -> tuple[NDArray[np.float64], int, int]:
     """Drop outliers and islands, fill small holes; returns (data, cells dropped, cells filled).
 
     Outliers: cells farther than 4 cells from their 5×5 median or 8 cells from the
     median of about 10×10 cells around them (a slope of about 40°). Islands: patches of fewer than
-    ``min_island_cells`` valid cells (mismatches at the edge of a pair's overlap).
+    ``min_island_cells`` valid cells (mismatches at the edge of a pair's overlap). Holes: patches of at
+    most ``max_hole_cells`` nodata cells that do not touch the grid's edge.
+
+    By tiles of ``tile`` cells with a margin of :data:`CLEAN_HALO` around each, read from the input:
+    every judgement is local (an island or a hole that reaches the margin is larger than the margin,
+    so it is neither), and the heights are taken against one median of the whole grid, so a tile's
+    cells come out as the whole grid's would, in memory of one tile.
     """
+    halo = max(CLEAN_HALO, 2 * min_island_cells, 2 * max_hole_cells, 32)
+    valid = np.isfinite(data)
+    base = float(np.median(data[valid])) if valid.any() else 0.0
+    del valid
+    h, w = data.shape
+    out = np.empty_like(data)
+    n_bad = n_fill = 0
+    step = max(2, int(tile) // 2 * 2)            # even offsets: the half-resolution median keeps its phase
+    for r0 in range(0, h, step):
+        for c0 in range(0, w, step):
+            r1, c1 = min(h, r0 + step), min(w, c0 + step)
+            a0, b0 = max(0, r0 - halo) // 2 * 2, max(0, c0 - halo) // 2 * 2
+            a1, b1 = min(h, r1 + halo), min(w, c1 + halo)
+            got, bad, fill = _clean_region(data[a0:a1, b0:b1], cell, max_hole_cells, min_island_cells, base)
+            core = (slice(r0 - a0, r1 - a0), slice(c0 - b0, c1 - b0))
+            out[r0:r1, c0:c1] = got[core]
+            n_bad += int(bad[core].sum())
+            n_fill += int(fill[core].sum())
+    return out, n_bad, n_fill
+
+
+def _clean_region(data: NDArray[np.float64], cell: float, max_hole_cells: int, min_island_cells: int,
+                  base: float) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
+    """:func:`clean_and_fill` on one region: (cleaned heights, cells dropped, cells filled)."""
     out = data.copy()
     bad = np.zeros(out.shape, dtype=bool)
     for scale, limit in ((1, 4.0 * cell), (2, 8.0 * cell)):
-        med = _local_median(out, scale)
+        med = _local_median(out, scale, base)
         worse = np.isfinite(out) & (np.abs(out - med) > limit)
         out[worse] = np.nan
         bad |= worse
+    del med
     n, labels, stats, _ = cv2.connectedComponentsWithStats(np.isfinite(out).astype(np.uint8), connectivity=8)
     island = (stats[:, cv2.CC_STAT_AREA] < min_island_cells)
     island[0] = False                                   # label 0: the nodata cells
@@ -168,14 +211,13 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     bad |= drop
     holes = ~np.isfinite(out)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(holes.astype(np.uint8), connectivity=4)
-    small = np.zeros(n, dtype=bool)
     h, w = out.shape
-    for k in range(1, n):
-        x, y, bw, bh, area = stats[k]
-        small[k] = area <= max_hole_cells and x > 0 and y > 0 and x + bw < w and y + bh < h
+    x, y, bw, bh, area = (stats[:, k] for k in range(5))
+    small = (area <= max_hole_cells) & (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h)
+    small[0] = False                                    # label 0: the valid cells
     fill = small[labels] & holes
     grow_into(out, fill)
-    return out, int(bad.sum()), int(fill.sum())
+    return out, bad, fill
 
 
 def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = None,

@@ -108,3 +108,41 @@ def test_fusion_memory_stays_under_a_cap_as_the_pairs_grow(tmp_path):
     whole = _capped("whole", str(tmp_path), 16)
     assert whole.returncode == 3 and "MEMORY-ERROR" in whole.stdout, "the cap must bite on the unbounded way"
     assert not [n for n in os.listdir(tmp_path) if n.startswith(".fusion-")]
+
+
+def _rough_dsm(shape: tuple[int, int], seed: int) -> np.ndarray:
+    """A sloping, bumpy DSM with what clean_and_fill must judge: outliers, islands, small and large holes."""
+    rng = np.random.default_rng(seed)
+    rows, cols = shape
+    yy, xx = np.mgrid[0:rows, 0:cols].astype(np.float64)
+    z = -0.004 * xx + 0.002 * yy + 0.3 * np.sin(xx / 37.0) * np.cos(yy / 23.0) + rng.normal(0, 0.01, shape)
+    spikes = rng.random(shape) < 0.01
+    z[spikes] += rng.normal(0, 3.0, int(spikes.sum()))
+    z[rng.random(shape) < 0.02] = np.nan                     # scattered single holes
+    for _ in range(60):                                      # holes of every size, some past the limit
+        r, c = rng.integers(0, rows), rng.integers(0, cols)
+        hh, ww = rng.integers(2, 14, size=2)
+        z[r:r + hh, c:c + ww] = np.nan
+    z[:, 300:340] = np.nan                                   # a gap across the grid, islands inside it
+    for _ in range(30):
+        r = rng.integers(0, rows)
+        z[r:r + rng.integers(1, 9), 305:305 + rng.integers(1, 12)] = 5.0 + rng.normal(0, 0.1)
+    for r in range(10, rows - 60, 47):                       # long patches: judged by their whole size only
+        z[r:r + 3, 300:340] = 2.0 + 0.001 * np.arange(40)    # 120 valid cells in the gap: kept
+        c = rng.integers(0, cols - 80)
+        z[r + 20:r + 22, c:c + 40] = np.nan                  # holes of 80 cells: too large to fill
+        z[r + 30:r + 70, c + 50] = np.nan                    # a hole of 40 cells in a column: filled
+    return z
+
+
+def test_clean_and_fill_by_tiles_equals_the_whole_grid():
+    from bathywarp.core.dsm import clean_and_fill
+
+    for shape, seed in (((701, 903), 1), ((640, 512), 2)):
+        z = _rough_dsm(shape, seed)
+        whole, bad_w, fill_w = clean_and_fill(z, 0.1, tile=1 << 20)
+        assert bad_w > 1000 and fill_w > 1000                 # it has work to do here
+        for tile in (128, 300, 512):
+            got, bad, fill = clean_and_fill(z, 0.1, tile=tile)
+            assert (bad, fill) == (bad_w, fill_w), tile
+            assert np.array_equal(got, whole, equal_nan=True), tile
