@@ -348,10 +348,16 @@ class BATHYWARP_OT_run_correction(JobOperator, bpy.types.Operator):
             positions = read_positions(positions_path)
         reference, dsm, resume = (convert.load_raster(p, convert.block_origin(s)) if p else None
                                   for p in (ref, dsm, resume))
+        from ..core.cluster import check_cluster, open_cluster
+
+        scheduler = s.scheduler.strip() or None
+        check_cluster(scheduler, None, "Scheduler")      # no Dask in Blender's Python: said now, not later
 
         def work(progress, cancelled):
-            return run_correction(block, out, settings, provisional_dsm=dsm, resume_with=resume,
-                                  reference=reference, progress=progress, cancelled=cancelled, positions=positions)
+            with open_cluster(scheduler) as executor:
+                return run_correction(block, out, settings, provisional_dsm=dsm, resume_with=resume,
+                                      reference=reference, progress=progress, cancelled=cancelled,
+                                      positions=positions, executor=executor)
         return work, out
 
     def _finish(self, context, report: dict, out: str):

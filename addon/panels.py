@@ -174,6 +174,7 @@ class BATHYWARP_PT_correction(_Panel, bpy.types.Panel):
             col.prop(s, "reorient_positions")
         col.prop(s, "out_dir")
         col.prop(s, "reference_path")
+        col.prop(s, "scheduler")
         _draw_job(col, s, "correction", "status", (("bathywarp.run_correction", "PLAY"),
                                                    ("bathywarp.load_run", "FILE_FOLDER")))
 

@@ -173,6 +173,11 @@ class BATHYWARP_PG_settings(bpy.types.PropertyGroup):
     reorient_positions: StringProperty(name="Positions", subtype="FILE_PATH", **PATH,
                                        description="With re-orientation: camera positions CSV name,x,y,z[,sigma] as "
                                        "the datum (block frame); empty: the cameras' own centres")
+    scheduler: StringProperty(name="Scheduler", default="",
+                              description="A running Dask scheduler (tcp://host:8786) to warp the photos and match "
+                              "the pairs on, as `bathywarp correct --scheduler`; empty: threads here. Needs Dask "
+                              "(pip install distributed) in Blender's Python; the photos and the run folder must be "
+                              "on storage the workers share")
     water_source: EnumProperty(name="Water surface", default="level", items=[
         ("level", "Level", "The water level (the plane's Z): a horizontal surface"),
         ("fit", "Shoreline fit", "The Water panel's last Fit From Shoreline (horizontal, tilted or TIN)")])

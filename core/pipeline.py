@@ -94,13 +94,15 @@ class _Run:
     prior: tuple | None = None          # (M, 3) positions, (M,) sigmas in the local frame: retriangulate's datum
     executor: Executor | None = None    # where photos are warped and pairs matched (core.cluster); None: threads
 
-    def stage(self, k: int, label: str) -> Progress:
+    def stage(self, k: int, label: str, unit: str = "") -> Progress:
+        """The progress of one stage of iteration ``k`` as the run's: "iteration 1: warp 12/60 photos"."""
         total_steps = 1 + (1 if self.settings.mode == "direct" else self.settings.iterations)
 
         def cb(done: int, total: int, msg: str) -> None:
             if self.progress is not None:
                 frac = (k + done / max(total, 1)) / total_steps
-                self.progress(int(round(frac * 1000)), 1000, f"iteration {k}: {label} {done}/{total}")
+                self.progress(int(round(frac * 1000)), 1000,
+                              f"iteration {k}: {label} {done}/{total}" + (f" {unit}" if unit else ""))
         return cb
 
     def finish_iteration(self, k: int, st: dict) -> Raster:
@@ -290,7 +292,7 @@ def _provisional(run: _Run, provisional_dsm: Raster | None) -> Raster:
             if z_range is None:
                 z_range = estimate_z_range(run.block)
             res = build_dsm(run.block, cell=run.settings.cell, z_range=z_range, settings=run.settings.match,
-                            threads=run.settings.threads, progress=run.stage(0, "matching"), cancelled=run.cancelled,
+                            threads=run.settings.threads, progress=run.stage(0, "matching", "pairs"), cancelled=run.cancelled,
                             executor=run.executor, spill_dir=_spill_dir(f, 0))
             dsm0 = res.raster
             source = {"source": "embedded matcher, original photos", **asdict(res.stats())}
@@ -328,7 +330,7 @@ def _iteration(run: _Run, k: int, prev: Raster, resume_with: Raster | None) -> I
     st = IterationStats(k, s.mode)
     if s.mode == "direct":
         res = build_dsm(run.block, grid=run.grid, cell=s.cell, z_range=run.z_range, surface=run.surface, ior=s.ior,
-                        settings=s.match, threads=s.threads, progress=run.stage(k, "refracted matching"),
+                        settings=s.match, threads=s.threads, progress=run.stage(k, "refracted matching", "pairs"),
                         cancelled=run.cancelled, executor=run.executor, spill_dir=_spill_dir(f, k))
         new, st.dsm = res.raster, asdict(res.stats())
     else:
@@ -364,7 +366,7 @@ def _matched(run: _Run, k: int, warped: Block, prev: Raster, st: IterationStats)
     t1 = time.perf_counter()
     check_cancel(run.cancelled, "the DSM of the warped photos")
     res = build_dsm(warped, grid=run.grid, cell=s.cell, z_range=_widen(run.z_range, prev), settings=s.match,
-                    threads=s.threads, progress=run.stage(k, "matching"), cancelled=run.cancelled,
+                    threads=s.threads, progress=run.stage(k, "matching", "pairs"), cancelled=run.cancelled,
                     executor=run.executor, spill_dir=_spill_dir(run.folder, k))
     new, st.dsm = res.raster, asdict(res.stats())
     st.dsm_seconds = round(time.perf_counter() - t1, 2)
@@ -426,7 +428,7 @@ def _warp_iteration(run: _Run, k: int, dsm: Raster, st: IterationStats) -> Block
     s, f = run.settings, run.folder
     band = int(np.ceil(0.1 * max(dsm.shape)))       # carry the DSM's edges out by 10% of its size
     stats = warp_block(run.block, RaycastGrid(extended(dsm, band)), run.surface, s.ior, f.images(k),
-                       f.warp_stats(k), s.warp, threads=s.threads, progress=run.stage(k, "warp"),
+                       f.warp_stats(k), s.warp, threads=s.threads, progress=run.stage(k, "warp", "photos"),
                        cancelled=run.cancelled, executor=run.executor)
     st.warp = WarpSummary.of_photos(stats)
     if st.warp.moved_nothing:

@@ -286,3 +286,40 @@ def test_operator_faults_report_the_cli_line_and_restore_the_settings(sim_block,
     assert out["disk"][0] == ["CANCELLED"] and "/full/disk/dsm.tif: No space left on device" in out["disk"][1]
     assert out["disk_unchanged"]
     assert out["dup"][0] == ["CANCELLED"] and "appears more than once" in out["dup"][1] and out["dup_unchanged"]
+
+
+def test_scheduler_address_runs_the_correction_on_a_dask_cluster(sim_block, tmp_path, run_cli):
+    """The Correction panel's Scheduler: the run on a Dask cluster equals the CLI's embedded one to the bit;
+    with no Dask in Blender's Python the operator refuses before any work, naming what is missing."""
+    truth = os.path.join(sim_block, "truth_dsm.tif")
+    code, _, err = run_cli("correct", "--images", os.path.join(sim_block, "photos"), "--cameras",
+                           os.path.join(sim_block, "colmap"), "--dsm", truth, "--water-level", "0", "--ior", "1.34",
+                           "--iterations", "1", "--out", str(tmp_path / "cli"), "--json")
+    assert code == 0, err
+    out = _run(f"""
+    try:
+        import distributed
+    except ImportError:
+        distributed = None
+    run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=D + "/photos")
+    s.dsm_path = D + "/truth_dsm.tif"
+    s.ior, s.iterations, s.water_level = 1.34, 1, 0.0
+    if distributed is None:
+        s.scheduler = "tcp://127.0.0.1:8786"
+        r = run(bpy.ops.bathywarp.run_correction, out_dir={str(tmp_path / "op")!r})
+        print(json.dumps({{"dask": False, "r": r, "written": os.path.exists({str(tmp_path / "op")!r})}}))
+    else:
+        with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                                      silence_logs=40) as cluster:
+            s.scheduler = cluster.scheduler_address
+            r = run(bpy.ops.bathywarp.run_correction, out_dir={str(tmp_path / "op")!r})
+        print(json.dumps({{"dask": True, "r": r, "status": s.status}}))
+    """, sim_block, tmp_path)
+    if not out["dask"]:
+        assert out["r"][0] == ["CANCELLED"] and "Scheduler needs Dask" in out["r"][1], out
+        assert not out["written"]
+        return
+    assert out["r"][0] == ["FINISHED"], out
+    a = read_geotiff(str(tmp_path / "cli" / "iter_01" / "dsm.tif")).data
+    b = read_geotiff(str(tmp_path / "op" / "iter_01" / "dsm.tif")).data
+    assert np.array_equal(a, b, equal_nan=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 
 import cv2
@@ -133,6 +134,10 @@ def test_interrupted_run_resumes_exactly(sim_block, snell_run, tmp_path):
 
     with pytest.raises(Cancelled):
         run_correction(b, out, settings, progress=progress, cancelled=cancelled)
+    # The progress names the iteration, the stage and the photo or pair count (the panel and status bar show it).
+    n = len(b.images)
+    assert f"iteration 1: warp {n}/{n} photos" in calls and "iteration 2: warp 1/%d photos" % n in calls
+    assert any(re.fullmatch(r"iteration 0: matching (\d+)/\1 pairs", m) for m in calls), calls[:3]
     assert os.path.isfile(os.path.join(out, "iter_01", "stats.json"))
     assert not os.path.isfile(os.path.join(out, "iter_02", "stats.json"))
     partial = [f for f in os.listdir(os.path.join(out, "iter_02", "images")) if not f.startswith(".")]
@@ -140,6 +145,7 @@ def test_interrupted_run_resumes_exactly(sim_block, snell_run, tmp_path):
     assert not [f for f in os.listdir(os.path.join(out, "iter_02", "images")) if f.startswith(".tmp")]
     rep = run_correction(b, out, settings)
     assert rep["status"] == "finished"
+    assert not [d for _, dirs, _ in os.walk(out) for d in dirs if d.startswith(".fusion-")], "fusion spills removed"
     for k in (1, 2, 3):
         mine = read_geotiff(os.path.join(out, f"iter_{k:02d}", "dsm.tif")).data
         ref = read_geotiff(os.path.join(ref_out, f"iter_{k:02d}", "dsm.tif")).data
