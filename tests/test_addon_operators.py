@@ -84,12 +84,17 @@ def test_water_plane_drag_reaches_the_core(sim_block, tmp_path):
     assert abs(out["point"] - float(land[3])) < 1e-6 and abs(out["plane_after_point"] - out["point"]) < 1e-6
 
 
-def test_one_iteration_through_the_operator_equals_the_cli(sim_block, tmp_path, run_cli):
+def _cli_one_iteration(sim_block, tmp_path, run_cli) -> None:
+    """``bathywarp correct`` for one iteration from the true DSM into tmp_path/cli (embedded threads)."""
     truth = os.path.join(sim_block, "truth_dsm.tif")
     code, _, err = run_cli("correct", "--images", os.path.join(sim_block, "photos"), "--cameras",
                            os.path.join(sim_block, "colmap"), "--dsm", truth, "--water-level", "0", "--ior", "1.34",
                            "--iterations", "1", "--out", str(tmp_path / "cli"), "--json")
     assert code == 0, err
+
+
+def test_one_iteration_through_the_operator_equals_the_cli(sim_block, tmp_path, run_cli):
+    _cli_one_iteration(sim_block, tmp_path, run_cli)
     out = _run(f"""
     run(bpy.ops.bathywarp.import_cameras, cameras=D + "/colmap", photos=D + "/photos")
     s.dsm_path = D + "/truth_dsm.tif"
@@ -291,11 +296,7 @@ def test_operator_faults_report_the_cli_line_and_restore_the_settings(sim_block,
 def test_scheduler_address_runs_the_correction_on_a_dask_cluster(sim_block, tmp_path, run_cli):
     """The Correction panel's Scheduler: the run on a Dask cluster equals the CLI's embedded one to the bit;
     with no Dask in Blender's Python the operator refuses before any work, naming what is missing."""
-    truth = os.path.join(sim_block, "truth_dsm.tif")
-    code, _, err = run_cli("correct", "--images", os.path.join(sim_block, "photos"), "--cameras",
-                           os.path.join(sim_block, "colmap"), "--dsm", truth, "--water-level", "0", "--ior", "1.34",
-                           "--iterations", "1", "--out", str(tmp_path / "cli"), "--json")
-    assert code == 0, err
+    _cli_one_iteration(sim_block, tmp_path, run_cli)
     out = _run(f"""
     try:
         import distributed
