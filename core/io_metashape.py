@@ -332,9 +332,33 @@ def metashape_calibration(camera: Camera) -> dict[str, float]:
     return {"f": fy, "b1": fx - fy, "cx": cx - w / 2.0, "cy": cy - h / 2.0, **k}
 
 
+def _to_geocentric(block: Block) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """A georeferenced block's cameras as Metashape keeps them: (chunk translation T, world-from-camera
+    rotations, centres − T), the world geocentric (ECEF) on the CRS's datum; the inverse of
+    :func:`_georeference` (centres through pyproj, rotations by the map's rotation at each camera)."""
+    from . import crs as crsmod
+
+    work = crsmod.parse_crs(block.crs, "the block's CRS")
+    ecef = crsmod.geocentric_of(work)
+    centres = block.centres + block.origin
+    tr = crsmod.transformer(work, ecef)
+    world = crsmod.transform_points(centres, work, ecef, tr=tr)
+    rots = crsmod.map_rotations(centres, work, ecef, step=1.0, tr=tr) @ np.array([im.pose.rotation
+                                                                                for im in block.images])
+    t = np.round(np.median(world, axis=0), 0)
+    return t, list(rots), world - t
+
+
 def write_metashape_xml(block: Block, path: str | os.PathLike[str]) -> None:
-    """Write the block as a Metashape camera XML (local frame, identity chunk transform), atomically."""
+    """Write the block as a Metashape camera XML, atomically.
+
+    A block with a CRS is written as Metashape writes a georeferenced chunk: the cameras in geocentric
+    (ECEF) coordinates of the CRS's datum (a chunk ``<transform>`` carrying the translation), the CRS as
+    the ``<reference>``; :func:`read_metashape_xml` takes them back into the same frame and origin. A
+    block without one: its own frame (local coordinates, no chunk transform)."""
     from .atomic import atomic_path
+
+    geo = _to_geocentric(block) if block.crs and not is_local(block.crs) else None
 
     doc = ET.Element("document", version="1.5.0")
     chunk = ET.SubElement(doc, "chunk", label="Bathywarp", enabled="true")
@@ -353,7 +377,16 @@ def write_metashape_xml(block: Block, path: str | os.PathLike[str]) -> None:
     for i, im in enumerate(block.images):
         cam = ET.SubElement(cams, "camera", id=str(i), sensor_id=str(ids[im.camera_id]),
                             label=os.path.splitext(im.name)[0])
-        ET.SubElement(cam, "transform").text = " ".join(repr(float(v)) for v in im.pose.matrix.ravel())
+        m = im.pose.matrix
+        if geo is not None:
+            m = np.eye(4)
+            m[:3, :3], m[:3, 3] = geo[1][i], geo[2][i]
+        ET.SubElement(cam, "transform").text = " ".join(repr(float(v)) for v in np.asarray(m).ravel())
+    if geo is not None:
+        tr = ET.SubElement(chunk, "transform")
+        ET.SubElement(tr, "rotation").text = " ".join(["1", "0", "0", "0", "1", "0", "0", "0", "1"])
+        ET.SubElement(tr, "translation").text = " ".join(repr(float(v)) for v in geo[0])
+        ET.SubElement(tr, "scale").text = "1"
     ET.SubElement(chunk, "reference").text = block.crs or 'LOCAL_CS["Local Coordinates (m)",LOCAL_DATUM["Local Datum",0],UNIT["metre",1]]'
     ET.indent(doc)
     with atomic_path(path, suffix=".xml") as tmp:

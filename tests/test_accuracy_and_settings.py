@@ -56,3 +56,35 @@ def test_metashape_writer_round_trip(tmp_path):
     assert got.model == "OPENCV" and np.allclose(got.params, cam.params, atol=1e-12)
     for a, b in zip(images, back.images):
         assert np.allclose(a.pose.matrix, b.pose.matrix, atol=1e-12)
+
+
+def test_metashape_writer_georeferenced_round_trip(tmp_path):
+    """A block in UTM 33N (with its origin) is written as Metashape writes a georeferenced chunk (cameras in
+    ECEF) and read back in the same frame; the ECEF centres are pyproj's conversion of the UTM ones."""
+    import xml.etree.ElementTree as ET
+
+    import pyproj
+
+    cam = Camera("SIMPLE_RADIAL", 640, 480, np.array([500.0, 320.0, 240.0, -0.05]))
+    rng = np.random.default_rng(3)
+    origin = np.array([450_300.0, 5_012_400.0, 0.0])
+    images = [BlockImage(f"IMG_{k}.jpg", 1, Pose(DOWN @ _rx(rng.normal(0, 0.05)), rng.normal(0, 40, 3) + [0, 0, 95]))
+              for k in range(5)]
+    block = Block({1: cam}, images, origin, "EPSG:32633")
+    write_metashape_xml(block, tmp_path / "geo.xml")
+    chunk = ET.parse(tmp_path / "geo.xml").getroot().find("chunk")
+    t = np.array(chunk.find("transform/translation").text.split(), float)
+    m0 = np.array(chunk.find("cameras/camera/transform").text.split(), float).reshape(4, 4)
+    ecef = pyproj.Transformer.from_crs("EPSG:32633", "EPSG:4978", always_xy=True)
+    c0 = images[0].pose.centre + origin
+    assert np.allclose(m0[:3, 3] + t, ecef.transform(*c0), atol=1e-6)
+    assert np.linalg.norm(t) > 6.3e6 and chunk.find("reference").text == "EPSG:32633"
+    back = read_metashape_xml(tmp_path / "geo.xml")
+    assert back.crs == "EPSG:32633" and np.allclose(back.origin, origin)
+    for a, b in zip(images, back.images):
+        assert np.abs(a.pose.centre - b.pose.centre).max() < 1e-6
+        assert np.abs(a.pose.rotation - b.pose.rotation).max() < 1e-8     # the map's rotation by 1 m differences
+
+
+def _rx(a: float) -> np.ndarray:
+    return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
