@@ -24,7 +24,7 @@ from .block import Block
 from .cluster import local, share, slots
 from .camera import backproject, ground_points
 from .errors import InputError, SettingsError
-from .fusion import CellSpill
+from .fusion import CellSpill, medians_by_cell
 from .glint import glint_mask, masked_share
 from .intersect import intersect_lines
 from .matcher import (MatchSettings, Pair, match_pair, rectify, rectifying_rotation,
@@ -117,6 +117,9 @@ def _cell_medians(points: NDArray[np.float64], grid: Raster) -> tuple[NDArray[np
     row = np.floor((grid.y0 - points[:, 1]) / grid.dy).astype(np.int64)
     rows, cols = grid.shape
     ok = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+    if rows * cols < 1 << 32:               # the heights as the fusion keeps them (float32), one key sort
+        cells, med = medians_by_cell(row[ok] * cols + col[ok], points[ok, 2].astype(np.float32))
+        return cells.astype(np.int64), med.astype(np.float32)
     cells, med, _ = group_median(row[ok] * cols + col[ok], points[ok, 2])
     return cells, med.astype(np.float32)
 
@@ -155,10 +158,13 @@ def _local_median(data: NDArray[np.float64], scale: int, base: float | None = No
 #: (more than any island or hole it judges, and than its filters reach), so memory does not grow with the grid.
 CLEAN_TILE = 1024
 CLEAN_HALO = 128
+#: A grid of at most this many cells is cleaned as one region (no margins to redo; about 200 MB at the peak).
+CLEAN_MAX_REGION = 4_000_000
 
 
 def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int = 64,
-                   min_island_cells: int = 100, tile: int = CLEAN_TILE) -> tuple[NDArray[np.float64], int, int]:
+                   min_island_cells: int = 100, tile: int = CLEAN_TILE,
+                   max_region: int = CLEAN_MAX_REGION) -> tuple[NDArray[np.float64], int, int]:
     """Drop outliers and islands, fill small holes; returns (data, cells dropped, cells filled).
 
     Outliers: cells farther than 4 cells from their 5×5 median or 8 cells from the
@@ -166,12 +172,17 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     ``min_island_cells`` valid cells (mismatches at the edge of a pair's overlap). Holes: patches of at
     most ``max_hole_cells`` nodata cells that do not touch the grid's edge.
 
-    By tiles of ``tile`` cells with a margin of :data:`CLEAN_HALO` around each, read from the input:
+    A grid of more than ``max_region`` cells goes by tiles of ``tile`` cells with a margin of
+    :data:`CLEAN_HALO` (at least) around each, read from the input:
     every judgement is local (an island or a hole that reaches the margin is larger than the margin,
     so it is neither), and the heights are taken against one median of the whole grid, so a tile's
     cells come out as the whole grid's would, in memory of one tile.
     """
-    halo = max(CLEAN_HALO, 2 * min_island_cells, 2 * max_hole_cells, 32)
+    # A patch reaching the margin's outer edge is at least the margin wide; past the filters' reach
+    # (16 cells) that is more cells than an island or a hole may have.
+    halo = max(CLEAN_HALO, min_island_cells + 32, max_hole_cells + 32)
+    if data.size <= max_region:
+        tile = max(data.shape)
     valid = np.isfinite(data)
     base = float(np.median(data[valid])) if valid.any() else 0.0
     del valid

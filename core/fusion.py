@@ -101,16 +101,22 @@ def tile_medians(path: str, tile: int) -> tuple[NDArray[np.uint32], NDArray[np.f
 
 
 def cell_medians(entries: NDArray) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
-    """The median height per cell of ``ENTRY`` records, as :func:`~.raster.group_median` gives it.
+    """The median height per cell of ``ENTRY`` records: :func:`medians_by_cell`."""
+    return medians_by_cell(entries["cell"], entries["z"])
+
+
+def medians_by_cell(cells: NDArray, z: NDArray[np.float32]) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
+    """The median of float32 heights per cell (cells below 2**32), as :func:`~.raster.group_median` gives
+    it: (distinct cells in order, medians).
 
     One sort of 64-bit keys (the cell in the high half, the height's bits made to sort as the heights do in
     the low half) instead of a two-key lexsort: the same order of heights within each cell, several times
     faster."""
-    if entries.size == 0:
+    if cells.size == 0:
         return np.zeros(0, np.uint32), np.zeros(0)
-    bits = entries["z"].view(np.uint32)
+    bits = np.ascontiguousarray(z, dtype=np.float32).view(np.uint32)
     sortable = np.where(bits & np.uint32(0x80000000), ~bits, bits | np.uint32(0x80000000))
-    key = (entries["cell"].astype(np.uint64) << np.uint64(32)) | sortable.astype(np.uint64)
+    key = (cells.astype(np.uint64) << np.uint64(32)) | sortable.astype(np.uint64)
     key.sort()
     cell = (key >> np.uint64(32)).astype(np.uint32)
     low = (key & np.uint64(0xFFFFFFFF)).astype(np.uint32)

@@ -180,19 +180,52 @@ def rectify(cam_l: Camera, pose_l: Pose, cam_r: Camera, pose_r: Pose,
     cx_l = float(-0.5 * (lo + hi) + width / 2.0)
     cxs = (cx_l, cx_l + shift)
     cy = float(-0.5 * (v_lo + v_hi) + height / 2.0)
-    maps = []
-    cols, rows = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    for k, (cam, pose) in enumerate(((cam_l, pose_l), (cam_r, pose_r))):
-        d = np.stack([(cols - cxs[k]) / focal, (rows - cy) / focal, np.ones_like(cols)], axis=-1).reshape(-1, 3)
-        pts = pose.centre + d @ rot.T            # points one unit ahead, in world
-        px = project(cam, pose, pts)
-        cv = to_opencv_pixels(px)
-        bad = ~np.all(np.isfinite(cv), axis=1)
-        cv[bad] = -10.0
-        maps.append((cv[:, 0].reshape(height, width).astype(np.float32),
-                     cv[:, 1].reshape(height, width).astype(np.float32)))
+    maps = tuple(rect_map(cam, pose, rot, focal, cxs[k], cy, width, height)
+                 for k, (cam, pose) in enumerate(((cam_l, pose_l), (cam_r, pose_r))))
     return Rectification(rot, focal, (width, height), cxs, cy, (pose_l.centre, pose_r.centre),
                          (maps[0], maps[1]))
+
+
+#: Rectification maps are computed exactly on a grid of nodes and bilinearly in between (the map, a rotation
+#: and the lens model, is smooth): the grid starts at this step and is halved until the map at the cells'
+#: centres, where bilinear interpolation is worst, is within RECT_MAP_TOL of the exact one.
+RECT_MAP_STEP = 16
+RECT_MAP_TOL = 0.005
+
+
+def _source_pixels(cam: Camera, pose: Pose, rot: NDArray, focal: float, cx: float, cy: float,
+                   cols: NDArray, rows: NDArray) -> NDArray[np.float64]:
+    """Photo pixels (OpenCV convention, ..., 2) seen at rectified pixels (cols, rows); NaN where none."""
+    d = np.stack([(cols - cx) / focal, (rows - cy) / focal, np.ones_like(cols)], axis=-1).reshape(-1, 3)
+    pts = pose.centre + d @ rot.T            # points one unit ahead, in world
+    return to_opencv_pixels(project(cam, pose, pts)).reshape(cols.shape + (2,))
+
+
+def rect_map(cam: Camera, pose: Pose, rot: NDArray, focal: float, cx: float, cy: float, width: int, height: int,
+             step: int = RECT_MAP_STEP, tol: float = RECT_MAP_TOL) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The cv2.remap maps (x, y) of one photo into the rectified frame: exact on a grid of nodes, bilinear
+    between, the grid as coarse as keeps the map within ``tol`` px (``step`` 1: exact at every pixel; so
+    too where a node has no source pixel, e.g. behind the camera)."""
+    def at(cols: NDArray, rows: NDArray) -> NDArray[np.float64]:
+        return _source_pixels(cam, pose, rot, focal, cx, cy, *np.meshgrid(cols, rows))
+
+    while step > 1 and width > step and height > step:
+        # Nodes where cv2.resize by ``step`` samples them: node k at pixel (k - 0.5) * step - 0.5, the output
+        # cropped by one step, so every pixel lies between four nodes and none is extrapolated.
+        xs = (np.arange(width // step + 3) - 0.5) * step - 0.5
+        ys = (np.arange(height // step + 3) - 0.5) * step - 0.5
+        nodes = at(xs, ys)
+        mid = at(xs[:-1] + 0.5 * step, ys[:-1] + 0.5 * step)
+        guess = 0.25 * (nodes[:-1, :-1] + nodes[:-1, 1:] + nodes[1:, :-1] + nodes[1:, 1:])
+        if np.isfinite(nodes).all() and np.isfinite(mid).all() and np.abs(mid - guess).max() <= tol:
+            full = cv2.resize(nodes.astype(np.float32), (len(xs) * step, len(ys) * step),
+                              interpolation=cv2.INTER_LINEAR)
+            cv = full[step:step + height, step:step + width]
+            return np.ascontiguousarray(cv[..., 0]), np.ascontiguousarray(cv[..., 1])
+        step //= 2
+    cv = at(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    cv[~np.all(np.isfinite(cv), axis=-1)] = -10.0
+    return cv[..., 0].astype(np.float32), cv[..., 1].astype(np.float32)
 
 
 def valid_mask(gray: NDArray[np.uint8]) -> NDArray[np.uint8]:

@@ -185,6 +185,9 @@ def group_median(idx: NDArray[np.int64], z: NDArray[np.float64]) -> tuple[NDArra
 def grow_into(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int | None = None) -> None:
     """Fill the ``todo`` cells in place, ring by ring, with the mean of their valid 3×3 neighbours."""
     todo = todo & ~np.isfinite(data)
+    if todo.any() and np.array_equal(todo, ~np.isfinite(data)):
+        _grow_rings(data, todo, rounds)
+        return
     kernel = np.ones((3, 3), np.float64)
     k = 0
     while todo.any() and (rounds is None or k < rounds):
@@ -197,6 +200,36 @@ def grow_into(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int | 
         data[ready] = total[ready] / count[ready]
         todo &= ~ready
         k += 1
+
+
+#: The 8 neighbours of a cell, as (row, column) steps.
+_NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+
+
+def _grow_rings(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int | None) -> None:
+    """:func:`grow_into` where every nodata cell is to be filled: the round that fills a cell is its
+    chessboard distance to the valid cells (one distance transform), and each ring is filled from the
+    rings before it, touching only its own cells (the loop filters the whole grid once a round)."""
+    if not np.isfinite(data).any():
+        return
+    h, w = data.shape
+    dist = cv2.distanceTransform(todo.astype(np.uint8), cv2.DIST_C, 3).ravel()
+    cells = np.flatnonzero(todo.ravel() if rounds is None else todo.ravel() & (dist <= rounds))
+    if not cells.size:
+        return
+    cells = cells[np.argsort(dist[cells], kind="stable")]
+    ring = dist[cells]
+    cuts = np.flatnonzero(np.r_[True, ring[1:] != ring[:-1], True])
+    padded = np.full((h + 2, w + 2), np.nan)
+    padded[1:-1, 1:-1] = data
+    flat = padded.ravel()
+    at = (cells // w + 1) * (w + 2) + cells % w + 1                     # the cells in the padded grid
+    steps = np.array([dr * (w + 2) + dc for dr, dc in _NEIGHBOURS])
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        near = flat[at[a:b, None] + steps[None, :]]
+        ok = np.isfinite(near)
+        flat[at[a:b]] = np.where(ok, near, 0.0).sum(axis=1) / ok.sum(axis=1)
+    data[...] = padded[1:-1, 1:-1]
 
 
 def extended(raster: Raster, cells: int) -> Raster:

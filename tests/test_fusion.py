@@ -143,6 +143,6 @@ def test_clean_and_fill_by_tiles_equals_the_whole_grid():
         whole, bad_w, fill_w = clean_and_fill(z, 0.1, tile=1 << 20)
         assert bad_w > 1000 and fill_w > 1000                 # it has work to do here
         for tile in (128, 300, 512):
-            got, bad, fill = clean_and_fill(z, 0.1, tile=tile)
+            got, bad, fill = clean_and_fill(z, 0.1, tile=tile, max_region=0)
             assert (bad, fill) == (bad_w, fill_w), tile
             assert np.array_equal(got, whole, equal_nan=True), tile

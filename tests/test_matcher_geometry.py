@@ -36,3 +36,29 @@ def test_rectification_and_triangulation_are_exact():
     ray_l = rect.rays(np.array([float(col)]), np.array([float(row)]), 0)[0]
     assert np.linalg.norm(np.cross(straight[0] - rect.centres[0], ray_l)) / np.linalg.norm(ray_l) < 1e-6
     assert abs((straight[0] - rect.centres[0]) @ rect.rotation[:, 2] - loc[2]) < 0.2
+
+
+def test_rectification_maps_between_their_nodes_are_within_a_hundredth_of_a_pixel():
+    """rect_map computes the maps exactly every RECT_MAP_STEP pixels and bilinearly between: against the exact
+    per-pixel maps, under strong lens distortion (a 20 MP OPENCV camera, a wide FULL_OPENCV one) and tilted poses."""
+    from bathywarp.core.matcher import RECT_MAP_STEP, rect_map, rectifying_rotation
+
+    cams = [Camera("OPENCV", 2736, 1824, np.array([1825.0, 1826.0, 1370.0, 909.0, -0.12, 0.08, 0.001, -0.0015])),
+            Camera("FULL_OPENCV", 1000, 750, np.array([620.0, 621.0, 502.0, 371.0, -0.28, 0.11, 0.0005, 0.0003,
+                                                       -0.02, 0.01, 0.005, 0.002])),
+            Camera("SIMPLE_RADIAL", 640, 480, np.array([500.0, 320.0, 240.0, -0.2]))]
+    tilt = np.radians(4.0)
+    rx = np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]])
+    for cam in cams:
+        a = Pose(DOWN, np.array([0.0, 0.0, 80.0]))
+        b = Pose(rx @ DOWN, np.array([25.0, 3.0, 81.0]))
+        rect = rectify(cam, a, cam, b, (70.0, 95.0))
+        rot = rectifying_rotation(a, b)
+        w, h = rect.size
+        for k, pose in ((0, a), (1, b)):
+            exact = rect_map(cam, pose, rot, rect.focal, rect.cx[k], rect.cy, w, h, step=1)
+            fast = rect.maps[k]
+            inside = (exact[0] > 0) & (exact[0] < cam.width - 1) & (exact[1] > 0) & (exact[1] < cam.height - 1)
+            assert inside.mean() > 0.5
+            err = np.hypot(fast[0] - exact[0], fast[1] - exact[1])[inside]
+            assert err.max() < 0.01, (cam.model, k, float(err.max()))
