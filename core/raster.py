@@ -187,7 +187,14 @@ def grow_into(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int | 
     todo = todo & ~np.isfinite(data)
     if todo.any() and np.array_equal(todo, ~np.isfinite(data)):
         _grow_rings(data, todo, rounds)
-        return
+    else:
+        grow_by_rounds(data, todo, rounds)
+
+
+def grow_by_rounds(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int | None = None) -> None:
+    """:func:`grow_into` by its definition: every round, each ``todo`` cell next to a valid one gets their
+    mean (two filters of the whole grid a round; nodata cells outside ``todo`` stay and block the fill)."""
+    todo = todo & ~np.isfinite(data)
     kernel = np.ones((3, 3), np.float64)
     k = 0
     while todo.any() and (rounds is None or k < rounds):

@@ -1,27 +1,15 @@
-"""Filling nodata cells ring by ring (core/raster.py grow_into): the ring method equals the round-by-round fill."""
+"""Filling nodata cells ring by ring (core/raster.py grow_into): the ring method equals the round-by-round fill
+(grow_by_rounds, the definition, which grow_into still uses where some nodata cells are not to be filled)."""
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
-from bathywarp.core.raster import Raster, extended, grow_into
+from bathywarp.core.raster import Raster, extended, grow_by_rounds, grow_into
 
 
 def _by_rounds(data: np.ndarray, rounds: int | None) -> np.ndarray:
-    """The round-by-round definition: every round, each nodata cell next to a valid one gets their mean."""
     out = data.copy()
-    todo = ~np.isfinite(out)
-    k = 0
-    while todo.any() and (rounds is None or k < rounds):
-        valid = np.isfinite(out)
-        total = cv2.filter2D(np.where(valid, out, 0.0), -1, np.ones((3, 3)), borderType=cv2.BORDER_CONSTANT)
-        count = cv2.filter2D(valid.astype(np.float64), -1, np.ones((3, 3)), borderType=cv2.BORDER_CONSTANT)
-        ready = todo & (count > 0)
-        if not ready.any():
-            break
-        out[ready] = total[ready] / count[ready]
-        todo &= ~ready
-        k += 1
+    grow_by_rounds(out, ~np.isfinite(out), rounds)
     return out
 
 
