@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Photo warp speed: one 20 MP JPEG against a floor measured in the same run.
+"""Photo warp speed: one JPEG (20 MP by default, --format for others) against a floor measured in the same run.
 
 The photo is 5472 x 3648 (a DJI Phantom 4 Pro frame: 8.8 mm lens, 13.2 mm sensor, mild
 OPENCV distortion), textured noise at several scales, JPEG quality 92, taken from 100 m
@@ -10,7 +10,11 @@ bathywarp's warp_photo (grid rays on the DSM, refraction, grid inversion, dense 
 bicubic remap, JPEG with the Exif carried over). Best of --repeat runs for each; the
 ratio warp / floor is printed.
 
-Usage: python bench/warp_speed.py [--mode snell|paper] [--step PX] [--repeat R]
+``--format WxH`` takes the same camera (field of view, distortion) and flight at another size, e.g.
+1155x770 (0.9 MP): the warp should cost about the same per pixel at 1 MP as at 20 MP.
+``--threads`` (default 1): the warp's ray-casting threads and OpenCV's.
+
+Usage: python bench/warp_speed.py [--mode snell|paper] [--step PX] [--repeat R] [--format WxH] [--threads T]
 """
 from __future__ import annotations
 
@@ -28,6 +32,7 @@ from bathywarp.core.photowarp import WarpSettings, warp_photo
 from bathywarp.core.raster import Raster
 from bathywarp.core.raycast import RaycastGrid
 from bathywarp.core.surface import WaterSurface
+from bathywarp.core.threads import budget
 
 W, H = 5472, 3648
 
@@ -62,7 +67,12 @@ def main() -> None:
     ap.add_argument("--mode", choices=("snell", "paper"), default="snell")
     ap.add_argument("--step", type=float, default=16.0)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--format", default="5472x3648", help="photo size WxH (default the 20 MP frame)")
+    ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
+    global W, H
+    W, H = (int(v) for v in args.format.lower().split("x"))
+    cv2.setNumThreads(args.threads)
     f = 8.8 / 13.2 * W
     cam = Camera("OPENCV", W, H, np.array([f, f, W / 2 + 3.2, H / 2 - 2.1, -0.02, 0.005, 1e-4, -2e-4]))
     pose = Pose(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 100.0]))
@@ -81,15 +91,17 @@ def main() -> None:
         times, stats = [], None
         for _ in range(args.repeat):
             t = time.perf_counter()
-            stats = warp_photo(block, block.images[0], grid, WaterSurface.horizontal(0.0), 1.34,
-                               os.path.join(tmp, "out.jpg"), WarpSettings(args.mode, args.step, 92))
+            with budget(args.threads):
+                stats = warp_photo(block, block.images[0], grid, WaterSurface.horizontal(0.0), 1.34,
+                                   os.path.join(tmp, "out.jpg"), WarpSettings(args.mode, args.step, 92))
             times.append(time.perf_counter() - t)
     warp = min(times)
     print(f"photo {W}x{H} JPEG, mode {args.mode}, step {args.step:g} px: "
           f"{stats['submerged']}/{stats['grid']} grid nodes moved, max shift {stats['max_shift_px']:.1f} px")
     print(f"floor (decode + identity bicubic remap + encode): {floor:.3f} s")
     print(f"warp_photo:                                       {warp:.3f} s")
-    print(f"ratio warp / floor: {warp / floor:.2f}")
+    print(f"ratio warp / floor: {warp / floor:.2f}   ({warp / (W * H / 1e6):.3f} s/MP warp, "
+          f"{floor / (W * H / 1e6):.3f} s/MP floor, {args.threads} thread(s))")
 
 
 if __name__ == "__main__":

@@ -287,13 +287,17 @@ def triangulate_disparity(rect: Rectification, disp: NDArray[np.float32], surfac
     c_r = c_l - d
     r = rows.astype(np.float64)
     if surface is None or n_water is None:
-        u1 = (c_l - rect.cx[0]) / rect.focal
-        u2 = (c_r - rect.cx[1]) / rect.focal
         with np.errstate(divide="ignore", invalid="ignore"):
-            depth = rect.baseline / (u1 - u2)
+            depth = rect.baseline * rect.focal / (d + (rect.cx[1] - rect.cx[0]))    # u_left − u_right = that / f
         ok = np.isfinite(depth) & (depth > 0)
-        local = np.column_stack([u1, (r - rect.cy) / rect.focal, np.ones_like(u1)])[ok] * depth[ok, None]
-        return rect.centres[0] + local @ rect.rotation.T
+        depth = depth[ok]
+        u1 = (c_l[ok] - rect.cx[0]) * (depth / rect.focal)                         # rectified X, Y, Z = depth
+        v1 = (r[ok] - rect.cy) * (depth / rect.focal)
+        out = np.empty((depth.size, 3))
+        for i in range(3):                      # world = centre + R · (X, Y, Z), one axis at a time
+            rot = rect.rotation[i]
+            out[:, i] = rect.centres[0][i] + u1 * rot[0] + v1 * rot[1] + depth * rot[2]
+        return out
     dirs = np.stack([rect.rays(c_l, r, 0), rect.rays(c_r, r, 1)], axis=1)
     centres = np.broadcast_to(np.stack(rect.centres)[None], dirs.shape)
     out = []

@@ -98,11 +98,13 @@ class RaycastGrid:
         return z - bilinear(r.data, col, row)
 
     def intersect(self, origins: ArrayLike, directions: ArrayLike, chunk: int = 1 << 16,
-                  threads: int | None = None) -> RayHits:
+                  threads: int | None = None, t_max: ArrayLike | None = None) -> RayHits:
         """First intersection of each ray ``origin + t·direction`` (t ≥ 0) with the DSM.
 
-        Chunks of rays run on ``threads`` threads (default: the current task's share,
-        :func:`~.threads.inner_threads`; numpy releases the GIL in the array operations).
+        ``t_max``: a distance along each ray (per ray, or one for all) past which a hit is not
+        wanted (the ray is a miss there): the search stops there. Chunks of rays run on ``threads``
+        threads (default: the current task's share, :func:`~.threads.inner_threads`; numpy
+        releases the GIL in the array operations).
         """
         o_all = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         d_all = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
@@ -111,10 +113,13 @@ class RaycastGrid:
         n = d_all.shape[0]
         t_out = np.full(n, np.nan)
         status = np.full(n, MISS, dtype=np.int8)
+        limit = None if t_max is None else np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n,))
+
         def work(s: int) -> None:
             sl = slice(s, min(n, s + chunk))
             t_out[sl], status[sl] = self._intersect_chunk(np.ascontiguousarray(o_all[sl]),
-                                                          np.ascontiguousarray(d_all[sl]))
+                                                          np.ascontiguousarray(d_all[sl]),
+                                                          None if limit is None else limit[sl])
 
         cpus = threads or inner_threads()
         chunk = max(1024, min(chunk, -(-n // cpus)))        # balanced over the threads
@@ -162,7 +167,7 @@ class RaycastGrid:
         hi = np.minimum(hi_box, z_far)
         return lo, hi, hi_box < z_far, outside
 
-    def _intersect_chunk(self, o: NDArray, d: NDArray) -> tuple[NDArray, NDArray]:
+    def _intersect_chunk(self, o: NDArray, d: NDArray, t_max: NDArray | None = None) -> tuple[NDArray, NDArray]:
         """One chunk of rays through the max-pyramid: descend, step, refine (see the module docstring).
 
         Longer than 80 lines on purpose: it is the innermost vectorised loop of the warp,
@@ -176,6 +181,10 @@ class RaycastGrid:
         t_res = np.full(n, np.nan)
         status = np.full(n, MISS, dtype=np.int8)
         lo, hi, hi_is_box, outside = self._clip(o, d)
+        if t_max is not None:                   # the search ends there: a miss, not the grid's edge
+            limited = np.nan_to_num(t_max, nan=np.inf) < hi
+            hi = np.where(limited, t_max, hi)
+            hi_is_box = hi_is_box & ~limited
         status[outside] = LEFT_GRID
         live = np.flatnonzero((lo <= hi) & ~outside & np.all(np.isfinite(d), axis=1) & np.all(np.isfinite(o), axis=1))
         # A ray that starts its interval under the surface entered through the side or from below.
