@@ -106,3 +106,20 @@ def test_flat_dsm_every_ray_hits():
     h = g.intersect(o, d)
     assert h.hit.all()
     assert np.allclose(h.points[:, 2], -1.0, atol=1e-9)
+
+
+def test_search_limit_t_max():
+    """A hit within t_max is the unlimited hit (same t); one past it is a miss, never 'left the grid'."""
+    f = lambda X, Y: -4.0 + 0.08 * X + 1.2 * np.sin(X / 4.0) * np.cos(Y / 5.0)  # noqa: E731
+    g = RaycastGrid(grid(f))
+    o, d = rays_from(np.array([15.0, 15.0, 40.0]), 5000, 0.3, seed=3)
+    full = g.intersect(o, 7.0 * d)                       # directions of any length: t is a distance
+    assert full.hit.mean() > 0.9
+    limit = np.where(np.arange(5000) % 2 == 0, full.t - 0.01, full.t + 0.01)
+    got = g.intersect(o, 7.0 * d, t_max=np.nan_to_num(limit, nan=np.inf))
+    within = full.hit & (np.arange(5000) % 2 == 1)
+    past = full.hit & (np.arange(5000) % 2 == 0)
+    assert np.array_equal(got.status[within], full.status[within])
+    assert np.abs(got.t[within] - full.t[within]).max() < 1e-9
+    assert (got.status[past] == MISS).all()
+    assert np.array_equal(g.intersect(o, d, t_max=np.inf).status, g.intersect(o, d).status)
