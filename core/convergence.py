@@ -40,11 +40,23 @@ def surface_change(new: Raster, old: Raster, water_level) -> SurfaceChange:
     """Change of the submerged DSM between two iterations (new − old, at ``new``'s cells).
 
     ``water_level``: a number, or the water's height per cell of ``new`` (an array of its shape).
+    By bands of rows (about 260 000 cells each), so it needs no grid-sized temporaries.
     """
-    prev = old.sample_at(new)
-    both = np.isfinite(prev) & np.isfinite(new.data)
-    sub = both & ((new.data < water_level) | (prev < water_level))
-    d = (new.data - prev)[sub]
-    if not d.size:
+    xs, ys = new.x_centres(), new.y_centres()
+    level = np.asarray(water_level, dtype=np.float64)
+    band = max(1, (1 << 18) // max(1, len(xs)))
+    n, total, total_abs, total_sq = 0, 0.0, 0.0, 0.0
+    for r in range(0, len(ys), band):
+        gx, gy = np.meshgrid(xs, ys[r:r + band])
+        prev = old.sample(gx, gy)
+        cur = new.data[r:r + band]
+        w = level[r:r + band] if level.ndim == 2 else level
+        sub = np.isfinite(prev) & np.isfinite(cur) & ((cur < w) | (prev < w))
+        d = (cur - prev)[sub]
+        n += int(d.size)
+        total += float(d.sum())
+        total_abs += float(np.abs(d).sum())
+        total_sq += float((d * d).sum())
+    if not n:
         return SurfaceChange(0, None, None, None)
-    return SurfaceChange(int(d.size), float(np.mean(d)), float(np.mean(np.abs(d))), float(np.sqrt(np.mean(d**2))))
+    return SurfaceChange(n, total / n, total_abs / n, float(np.sqrt(total_sq / n)))

@@ -376,10 +376,13 @@ def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "fl
     np_type = _DTYPES[dtype]
     if nodata is None:
         nodata = raster.nodata if raster.nodata is not None else (-32768.0 if dtype == "int16" else -9999.0)
-    values = np.where(np.isfinite(raster.data), raster.data, nodata)
     if dtype == "int16":
-        values = np.clip(np.rint(values), -32768, 32767)
-    out = values.astype(np_type)
+        values = np.where(np.isfinite(raster.data), raster.data, nodata)
+        out = np.clip(np.rint(values), -32768, 32767).astype(np_type)
+        del values
+    else:                                   # cast first: one grid of the file's type, not two of float64
+        out = raster.data.astype(np_type)
+        out[~np.isfinite(raster.data)] = nodata
     keys = [1, 1, 0, 0]
     entries = [(_KEY_RASTER, _PIXEL_IS_AREA)]
     code = epsg_of(raster.crs)

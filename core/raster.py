@@ -106,10 +106,10 @@ class Raster:
     def sample_at(self, other: "Raster") -> NDArray[np.float64]:
         """This raster sampled (bilinear) at ``other``'s cell centres: an array of ``other``'s shape.
 
-        By bands of rows (about a million cells each): the temporaries stay small on any grid."""
+        By bands of rows (about 260 000 cells each): the temporaries stay small on any grid."""
         xs, ys = other.x_centres(), other.y_centres()
         out = np.empty(other.shape)
-        band = max(1, (1 << 20) // max(1, len(xs)))
+        band = max(1, (1 << 18) // max(1, len(xs)))
         for r in range(0, len(ys), band):
             gx, gy = np.meshgrid(xs, ys[r:r + band])
             out[r:r + band] = self.sample(gx, gy)

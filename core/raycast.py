@@ -69,13 +69,20 @@ class RaycastGrid:
             raise SettingsError("the DSM has no valid cell to cast rays onto")
         self.zmin = float(np.min(data[valid]))
         self.zmax = float(np.max(data[valid]))
-        # Highest surface value reachable from each cell's bilinear patch: 3x3 max, nodata = +inf.
+        # Highest surface value reachable from each cell's bilinear patch: 3x3 max, nodata = +inf (one
+        # grid-sized temporary at a time: a survey's DSM is large).
         kernel = np.ones((3, 3), np.uint8)
-        dil = cv2.dilate(np.where(valid, data, np.inf), kernel, borderType=cv2.BORDER_REPLICATE)
-        ero = cv2.erode(np.where(valid, data, -np.inf), kernel, borderType=cv2.BORDER_REPLICATE)
+        work = np.where(valid, data, -np.inf)
+        work = cv2.erode(work, kernel, dst=work, borderType=cv2.BORDER_REPLICATE)
+        np.negative(work, out=work)
         #: Lowest surface value of each finest tile (a ray below it is under the surface there).
-        self.tile_min = -_block_max(-ero, _BASE_TILE)
-        levels = [_block_max(dil, _BASE_TILE)]
+        self.tile_min = -_block_max(work, _BASE_TILE)
+        np.copyto(work, data)
+        work[~valid] = np.inf
+        del valid
+        work = cv2.dilate(work, kernel, dst=work, borderType=cv2.BORDER_REPLICATE)
+        levels = [_block_max(work, _BASE_TILE)]
+        del work
         while max(levels[-1].shape) > 1:
             levels.append(_block_max(levels[-1], _FACTOR))
         self.levels = levels

@@ -28,6 +28,24 @@ def test_accuracy_statistics_by_hand():
     assert ch.cells == 2 and ch.mean == pytest.approx(0.75)
 
 
+def test_surface_change_by_bands_equals_the_whole_grid():
+    """surface_change goes by bands of rows: on a grid of several bands, on another grid, with a water level
+    per cell, it equals the whole-grid formula."""
+    rng = np.random.default_rng(2)
+    new = Raster(rng.normal(-1.0, 2.0, (1500, 900)), 10.0, 900.0, 0.5, 0.5)      # 6 bands
+    new.data[rng.random(new.shape) < 0.1] = np.nan
+    old = Raster(rng.normal(-1.2, 2.0, (700, 500)), 9.0, 905.0, 1.0, 1.0)
+    level = np.linspace(-0.5, 0.5, new.shape[1])[None, :].repeat(new.shape[0], 0)
+    gx, gy = np.meshgrid(new.x_centres(), new.y_centres())
+    prev = old.sample(gx, gy)
+    sub = np.isfinite(prev) & np.isfinite(new.data) & ((new.data < level) | (prev < level))
+    d = (new.data - prev)[sub]
+    ch = surface_change(new, old, level)
+    assert ch.cells == d.size > 100_000
+    assert ch.mean == pytest.approx(np.mean(d), rel=1e-12) and ch.mean_abs == pytest.approx(np.mean(np.abs(d)), rel=1e-12)
+    assert ch.rms == pytest.approx(np.sqrt(np.mean(d ** 2)), rel=1e-12)
+
+
 def test_correction_settings_are_checked():
     with pytest.raises(SettingsError, match="mode"):
         CorrectionSettings(0.0, 1.34, "magic").check()
