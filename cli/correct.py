@@ -49,7 +49,8 @@ def add_warp(sub: argparse._SubParsersAction) -> None:
                    help=f"grid step in whole pixels (default {D['step']})")
     p.add_argument("--jpeg-quality", type=int, default=D["jpeg_quality"], metavar="Q",
                    help=f"quality of warped JPEGs (default {D['jpeg_quality']})")
-    p.add_argument("--threads", type=int, metavar="N", help="photos warped at once (default: up to 4)")
+    p.add_argument("--threads", type=int, metavar="N",
+                   help="the thread budget: photos warped at once, their ray casting sharing it (default: up to 4)")
     add_cluster(p)
     add_limits(p)
     p.add_argument("--out", required=True, metavar="DIR",

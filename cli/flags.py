@@ -126,7 +126,9 @@ def add_matching(p: argparse.ArgumentParser) -> None:
     g.add_argument("--cell", type=float, metavar="M", help="DSM cell size in metres (default: the photos' GSD)")
     g.add_argument("--z-range", type=float, nargs=2, metavar=("ZMIN", "ZMAX"),
                    help="heights the ground spans (default: estimated from feature matches)")
-    g.add_argument("--threads", type=int, metavar="N", help="worker threads (default: up to 4)")
+    g.add_argument("--threads", type=int, metavar="N",
+                   help="the thread budget: photos warped or pairs matched at once, their ray casting sharing it "
+                   "(default: up to 4)")
     add_limits(p)
 
 
