@@ -156,8 +156,9 @@ def _run_dsm(args: argparse.Namespace) -> dict:
         res = build_dsm(block, cell=args.cell, z_range=tuple(args.z_range) if args.z_range else None,
                         surface=surface, ior=n, threads=args.threads,
                         progress=None if args.json else ProgressBar("match"), executor=executor,
-                        # on a cluster the tiles are fused by the workers, beside the output (shared storage)
-                        spill_dir=os.path.dirname(os.path.abspath(args.out)) if executor is not None else None)
+                        # the fusion spills beside the output (several GB on a large survey: not the system's
+                        # temporary folder); on a cluster the workers reduce its tiles there (shared storage)
+                        spill_dir=os.path.dirname(os.path.abspath(args.out)))
     o = block.origin
     write_geotiff(res.raster.shifted(o[0], o[1], o[2]), args.out)
     st = asdict(res.stats())
