@@ -276,12 +276,18 @@ def ensure_water_plane(scene: bpy.types.Scene, extent: tuple[float, float, float
     return obj
 
 
+def typed(value: float) -> float:
+    """A float property as the user typed it: Blender keeps single precision (1.34 becomes 1.3400000333786),
+    the core gets the shortest decimal that float32 value stands for (1.34), as the CLI does from its text."""
+    return float(np.format_float_positional(np.float32(value), unique=True, trim="0"))
+
+
 def water_level_of(scene: bpy.types.Scene) -> float:
     """The water level the core gets: the plane's world Z when there is a plane, else the typed value."""
     s = scene.bathywarp
     if s.water_object is not None and s.water_object.name in bpy.data.objects:
-        return float(s.water_object.matrix_world.translation.z)
-    return float(s.water_level)
+        return typed(s.water_object.matrix_world.translation.z)
+    return typed(s.water_level)
 
 
 def water_level_changed(scene: bpy.types.Scene, from_property: bool) -> None:
@@ -327,9 +333,9 @@ def correction_settings(scene: bpy.types.Scene, block: Block | None = None):
         reorient = default_reorient(block) if block is not None else "none"
     else:
         reorient = s.reorient
-    return CorrectionSettings(water_level=level, water_surface=surface, ior=float(s.ior), mode=s.mode,
-                              iterations=int(s.iterations), tolerance=float(s.tolerance) or None,
-                              step=int(s.step), dsm_source=s.dsm_source, relaxation=float(s.relaxation),
+    return CorrectionSettings(water_level=level, water_surface=surface, ior=typed(s.ior), mode=s.mode,
+                              iterations=int(s.iterations), tolerance=typed(s.tolerance) or None,
+                              step=int(s.step), dsm_source=s.dsm_source, relaxation=typed(s.relaxation),
                               reorient=reorient)
 
 
@@ -559,9 +565,9 @@ class OrientationInputs:
         self.out = output_folder(getattr(s, out_prop), s.bl_rna.properties[out_prop].name)
         self.refraction = bool(s.orient_refraction)
         self.water_level = water_level_of(scene)
-        self.ior = float(s.ior)
-        self.position_sigma = float(s.position_sigma)
-        self.pixel_sigma = float(s.pixel_sigma)
+        self.ior = typed(s.ior)
+        self.position_sigma = typed(s.position_sigma)
+        self.pixel_sigma = typed(s.pixel_sigma)
         self.features = FeatureSettings(matching=s.matching, neighbours=int(s.neighbours),
                                         max_features=int(s.max_features), max_image_size=int(s.feature_size))
 

@@ -324,3 +324,15 @@ def test_scheduler_address_runs_the_correction_on_a_dask_cluster(sim_block, tmp_
     a = read_geotiff(str(tmp_path / "cli" / "iter_01" / "dsm.tif")).data
     b = read_geotiff(str(tmp_path / "op" / "iter_01" / "dsm.tif")).data
     assert np.array_equal(a, b, equal_nan=True)
+
+
+def test_float_properties_reach_the_core_as_typed(sim_block, tmp_path):
+    """Blender keeps float properties in single precision; the core gets what was typed (1.34, not
+    1.3400000333786011), so a panel run and the CLI with the same numbers are the same run."""
+    out = _run("""
+    from bathywarp.addon import convert
+    s.ior, s.water_level, s.relaxation = 1.34, -0.3, 0.7
+    st = convert.correction_settings(scene)
+    print(json.dumps({"raw": s.ior, "ior": st.ior, "level": st.water_level, "relax": st.relaxation}))
+    """, sim_block, tmp_path)
+    assert out["raw"] != 1.34 and out["ior"] == 1.34 and out["level"] == -0.3 and out["relax"] == 0.7
