@@ -364,6 +364,10 @@ def _crs(keys: dict[int, int], notes: list[str]) -> str | None:
     if code == _USER_DEFINED:
         notes.append("the CRS is user-defined (GeoKeys without an EPSG code): read without a CRS")
         return None
+    vertical = keys.get(_KEY_VERTICAL)
+    if code and vertical and vertical != _USER_DEFINED:
+        notes.append(f"the GeoKeys name the vertical datum EPSG:{vertical}: the heights are taken as they are "
+                     f"(the CRS as EPSG:{code})")
     return f"EPSG:{code}" if code else None
 
 
@@ -390,6 +394,9 @@ def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "fl
         geographic = 4000 <= code < 5000
         entries.insert(0, (_KEY_MODEL, 2 if geographic else 1))
         entries.append((_KEY_GEOGRAPHIC if geographic else _KEY_PROJECTED, code))
+        vertical = re.fullmatch(r"\s*EPSG:\d+\s*\+\s*(\d+)\s*", raster.crs or "", flags=re.IGNORECASE)
+        if vertical:                        # a compound code: its vertical datum as GDAL writes it
+            entries.append((_KEY_VERTICAL, int(vertical.group(1))))
     for key, value in sorted(entries):
         keys += [key, 0, 1, value]
     keys[3] = len(entries)

@@ -62,3 +62,22 @@ def test_ascii_grid_reads_and_writes_its_prj(tmp_path):
 
     with pytest.raises(InputError, match="g.prj"):
         read_ascii_grid(str(tmp_path / "g.asc"))
+
+
+def test_compound_crs_writes_the_vertical_datum_geokey(tmp_path):
+    """A DSM in EPSG:32633+3855 is tagged with both parts (ProjectedCSType 32633, VerticalCSType 3855, as GDAL
+    writes them); read back, the CRS is the horizontal part and a note names the vertical datum."""
+    import tifffile
+
+    from bathywarp.core.io_geotiff import read_geotiff, write_geotiff
+
+    write_geotiff(Raster(np.arange(12.0).reshape(3, 4), 500_000.0, 4_000_000.0, 2.0, 2.0, crs="EPSG:32633+3855"),
+                  str(tmp_path / "d.tif"))
+    with tifffile.TiffFile(str(tmp_path / "d.tif")) as tif:
+        v = tif.pages[0].tags[34735].value
+    keys = {v[i]: v[i + 3] for i in range(4, len(v), 4)}
+    assert keys[3072] == 32633 and keys[4096] == 3855 and v[3] == len(keys)
+    back = read_geotiff(str(tmp_path / "d.tif"))
+    assert back.crs == "EPSG:32633" and any("EPSG:3855" in n for n in back.notes)
+    write_geotiff(Raster(np.zeros((2, 2)), 0.0, 2.0, 1.0, 1.0, crs="EPSG:32633"), str(tmp_path / "h.tif"))
+    assert not read_geotiff(str(tmp_path / "h.tif")).notes
