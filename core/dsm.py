@@ -31,7 +31,7 @@ from .matcher import (MatchSettings, Pair, match_pair, rectify, rectifying_rotat
                       select_pairs, triangulate_disparity)
 from .photos import check_photo_size, read_gray, read_photo, to_gray8
 from .progress import CancelCheck, Progress, check_cancel
-from .raster import Raster, group_median, grow_into
+from .raster import Raster, grow_into
 from .stats import DsmStats
 from .surface import Surface, WaterSurface
 from .threads import budget, cpu_count, share_of
@@ -117,11 +117,9 @@ def _cell_medians(points: NDArray[np.float64], grid: Raster) -> tuple[NDArray[np
     row = np.floor((grid.y0 - points[:, 1]) / grid.dy).astype(np.int64)
     rows, cols = grid.shape
     ok = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
-    if rows * cols < 1 << 32:               # the heights as the fusion keeps them (float32), one key sort
-        cells, med = medians_by_cell(row[ok] * cols + col[ok], points[ok, 2].astype(np.float32))
-        return cells.astype(np.int64), med.astype(np.float32)
-    cells, med, _ = group_median(row[ok] * cols + col[ok], points[ok, 2])
-    return cells, med.astype(np.float32)
+    # The heights as the fusion keeps them (float32); grids stay under 2**32 cells (build_dsm).
+    cells, med = medians_by_cell(row[ok] * cols + col[ok], points[ok, 2].astype(np.float32))
+    return cells.astype(np.int64), med.astype(np.float32)
 
 
 def _local_median(data: NDArray[np.float64], scale: int, base: float | None = None) -> NDArray[np.float64]:
@@ -182,7 +180,7 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     # (16 cells) that is more cells than an island or a hole may have.
     halo = max(CLEAN_HALO, min_island_cells + 32, max_hole_cells + 32)
     if data.size <= max_region:
-        tile = max(data.shape)
+        tile = max(data.shape) + 1              # one region (the step below rounds down to even)
     valid = np.isfinite(data)
     base = float(np.median(data[valid])) if valid.any() else 0.0
     del valid
@@ -262,14 +260,16 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
     n_threads = threads or min(4, cpu_count())
     inner = share_of(n_threads, min(n_threads, len(pairs)))
     gray = _GreyPhotos(block, scale, keep=2 * n_threads + 4, mask_glint=settings.mask_glint)
+    if grid.data.size >= 1 << 32:   # the fusion's keys hold a cell index in 32 bits
+        raise SettingsError(f"a DSM of {grid.shape[1]}x{grid.shape[0]} cells is too large; give a larger cell size")
     geom = GridGeometry.of(grid)
 
-    def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
+    def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int, dict[int, float]]:
         il, ir = block.images[pair.left], block.images[pair.right]
-        with budget(inner):
+        with budget(inner):         # (the glint shares are kept by ``gray`` here: none to return)
             return _pair_cells(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose,
                                _rect_depth_range(block, pair, search), scale, search, surface, ior, geom, settings,
-                               lambda: gray(pair.left), lambda: gray(pair.right))
+                               lambda: gray(pair.left), lambda: gray(pair.right)) + ({},)
 
     order = sorted(range(len(pairs)), key=lambda k: (pairs[k].left, pairs[k].right))
     todo = [pairs[k] for k in order]
@@ -296,10 +296,9 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
         for pair, r in _in_order(submit, todo, window, progress, cancelled):
             spill.add(r[0], r[1])
             n_points += r[2]
-            if len(r) > 3:
-                for side, k in ((0, pair.left), (1, pair.right)):
-                    if side in r[3]:
-                        gray.glint_share[k] = r[3][side]
+            for side, k in ((0, pair.left), (1, pair.right)):
+                if side in r[3]:
+                    gray.glint_share[k] = r[3][side]
         gray.cache.clear()
         # The tiles go to the cluster only when the spill lies in the run's folder (storage the workers share).
         medians = spill.medians(executor if spill_dir is not None else None)

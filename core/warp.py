@@ -83,7 +83,7 @@ def forward_map(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: Surface, 
         hits = dsm.intersect(pose.centre[None], rays)
     else:
         # Only land before the water matters to the straight ray: its search ends at the surface.
-        t_surface, _ = surface.intersect(pose.centre[None], rays)
+        t_surface, at_surface = surface.intersect(pose.centre[None], rays)
         reaches = np.isfinite(t_surface) & (t_surface > 0)
         hits = dsm.intersect(pose.centre[None], rays, t_max=np.where(reaches, t_surface, np.inf))
     target = pix.copy()
@@ -105,7 +105,7 @@ def forward_map(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: Surface, 
             target[idx[ok]] = new[ok]
             idx = idx[ok]
         else:
-            new, ok = _snell_targets(camera, pose, dsm, surface, n, rays[idx])
+            new, ok = _snell_targets(camera, pose, dsm, surface, n, rays[idx], at_surface[idx])
             target[idx[ok]] = new[ok]
             counts["refracted_miss"] = int((~ok).sum())
             idx = idx[ok]
@@ -141,9 +141,9 @@ def _paper_targets(camera: Camera, pose: Pose, surface: Surface, n: float, pix: 
 
 
 def _snell_targets(camera: Camera, pose: Pose, dsm: RaycastGrid, surface: Surface, n: float,
-                   rays: NDArray) -> tuple[NDArray, NDArray]:
-    """Refract at the surface, hit the DSM again, project the seabed point straight."""
-    _, at_surface = surface.intersect(np.broadcast_to(pose.centre, rays.shape), rays)
+                   rays: NDArray, at_surface: NDArray) -> tuple[NDArray, NDArray]:
+    """Refract where the rays cross the surface (``at_surface``), hit the DSM again, project the seabed point
+    straight."""
     refracted = surface.refract(rays, n, at=at_surface)     # about the local normal where the ray enters
     second = dsm.intersect(at_surface, refracted)
     ok = second.hit
