@@ -27,6 +27,7 @@ from .errors import InputError, SettingsError
 from .fusion import CellSpill, medians_by_cell
 from .glint import glint_mask, masked_share
 from .intersect import intersect_lines
+from .memory import release
 from .matcher import (MatchSettings, Pair, match_pair, rectify, rectifying_rotation,
                       select_pairs, triangulate_disparity)
 from .photos import check_photo_size, read_gray, read_photo, to_gray8
@@ -99,8 +100,9 @@ def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float,
     return float(lo), float(hi)
 
 
-def dsm_grid(block: Block, z_range: tuple[float, float], cell: float) -> Raster:
-    """The empty raster covering every photo's footprint over the height range, snapped to ``cell``."""
+def dsm_grid(block: Block, z_range: tuple[float, float], cell: float) -> "GridGeometry":
+    """The grid covering every photo's footprint over the height range, snapped to ``cell`` (where its
+    cells lie: nothing of its size is allocated)."""
     pts = np.concatenate([ground_points(block.camera_of(im), im.pose, z, step=32)
                           for im in block.images for z in z_range])
     xmin, ymin = np.floor(pts[:, :2].min(axis=0) / cell) * cell
@@ -108,7 +110,7 @@ def dsm_grid(block: Block, z_range: tuple[float, float], cell: float) -> Raster:
     cols, rows = int(round((xmax - xmin) / cell)), int(round((ymax - ymin) / cell))
     if cols * rows > 400_000_000:
         raise SettingsError(f"a DSM of {cols}x{rows} cells is too large; give a larger cell size")
-    return Raster.empty(float(xmin), float(ymax), cols, rows, cell, crs=block.crs)
+    return GridGeometry(float(xmin), float(ymax), float(cell), float(cell), (rows, cols), block.crs)
 
 
 def _cell_medians(points: NDArray[np.float64], grid: Raster) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
@@ -162,7 +164,7 @@ CLEAN_MAX_REGION = 4_000_000
 
 def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int = 64,
                    min_island_cells: int = 100, tile: int = CLEAN_TILE,
-                   max_region: int = CLEAN_MAX_REGION) -> tuple[NDArray[np.float64], int, int]:
+                   max_region: int = CLEAN_MAX_REGION, in_place: bool = False) -> tuple[NDArray[np.float64], int, int]:
     """Drop outliers and islands, fill small holes; returns (data, cells dropped, cells filled).
 
     Outliers: cells farther than 4 cells from their 5×5 median or 8 cells from the
@@ -173,31 +175,46 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     A grid of more than ``max_region`` cells goes by tiles of ``tile`` cells with a margin of
     :data:`CLEAN_HALO` (at least) around each, read from the input:
     every judgement is local (an island or a hole that reaches the margin is larger than the margin,
-    so it is neither), and the heights are taken against one median of the whole grid, so a tile's
-    cells come out as the whole grid's would, in memory of one tile.
+    so it is neither), and the heights are taken against one reference height of the whole grid (the
+    middle of its range), so a tile's cells come out as the whole grid's would, in memory of one tile.
+    ``in_place``: the result is written into ``data`` itself (a row of tiles is held back until the
+    next row has read its margin), so cleaning a survey's grid needs no second grid.
     """
     # A patch reaching the margin's outer edge is at least the margin wide; past the filters' reach
     # (16 cells) that is more cells than an island or a hole may have.
     halo = max(CLEAN_HALO, min_island_cells + 32, max_hole_cells + 32)
     if data.size <= max_region:
         tile = max(data.shape) + 1              # one region (the step below rounds down to even)
-    valid = np.isfinite(data)
-    base = float(np.median(data[valid])) if valid.any() else 0.0
-    del valid
+    flat = data.reshape(-1)                     # (no copy of the grid: NaN-skipping reductions)
+    lo, hi = (np.fmin.reduce(flat), np.fmax.reduce(flat)) if flat.size else (np.nan, np.nan)
+    del flat
+    base = float(np.round(0.5 * (lo + hi))) if np.isfinite(lo) else 0.0
     h, w = data.shape
-    out = np.empty_like(data)
+    out = data if in_place else np.empty_like(data)
     n_bad = n_fill = 0
     step = max(2, int(tile) // 2 * 2)            # even offsets: the half-resolution median keeps its phase
+    held: deque = deque()                        # (first row, rows): results not yet written into ``data``
     for r0 in range(0, h, step):
+        r1 = min(h, r0 + step)
+        band = np.empty((r1 - r0, w))
         for c0 in range(0, w, step):
-            r1, c1 = min(h, r0 + step), min(w, c0 + step)
+            c1 = min(w, c0 + step)
             a0, b0 = max(0, r0 - halo) // 2 * 2, max(0, c0 - halo) // 2 * 2
             a1, b1 = min(h, r1 + halo), min(w, c1 + halo)
             got, bad, fill = _clean_region(data[a0:a1, b0:b1], cell, max_hole_cells, min_island_cells, base)
             core = (slice(r0 - a0, r1 - a0), slice(c0 - b0, c1 - b0))
-            out[r0:r1, c0:c1] = got[core]
+            band[:, c0:c1] = got[core]
             n_bad += int(bad[core].sum())
             n_fill += int(fill[core].sum())
+        held.append((r0, band))
+        # Rows the next row of tiles no longer reads (its margin starts ``halo`` rows above it) are final.
+        upto = h if r1 >= h else max(0, r1 - halo) // 2 * 2
+        while held and held[0][0] + len(held[0][1]) <= upto:
+            a, rows = held.popleft()
+            out[a:a + len(rows)] = rows
+    while held:
+        a, rows = held.popleft()
+        out[a:a + len(rows)] = rows
     return out, n_bad, n_fill
 
 
@@ -229,13 +246,14 @@ def _clean_region(data: NDArray[np.float64], cell: float, max_hole_cells: int, m
     return out, bad, fill
 
 
-def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = None,
+def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeometry | None" = None,
               z_range: tuple[float, float] | None = None, surface: Surface | None = None,
               ior: float | None = None, settings: MatchSettings = MatchSettings(), threads: int | None = None,
               progress: Progress | None = None, cancelled: CancelCheck | None = None,
               executor: Executor | None = None, spill_dir: str | None = None) -> DsmResult:
     """Dense DSM of the block's photos (``block`` must have photo paths). See the module docstring.
 
+    ``grid``: the raster (or only its :class:`GridGeometry`) whose cells the DSM fills.
     ``executor`` (see :mod:`.cluster`): where the pairs are matched, one task each (default: a pool of
     ``threads`` threads here). The pairs' cells are fused in bounded memory (:mod:`.fusion`): spilled by
     tiles into a temporary folder in ``spill_dir`` (default the system's), reduced one tile at a time;
@@ -252,6 +270,8 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
         if not cell > 0:
             raise SettingsError(f"DSM cell size {cell} must be positive")
         grid = dsm_grid(block, (z_lo, z_hi), cell)
+    geom = grid if isinstance(grid, GridGeometry) else GridGeometry.of(grid)
+    del grid                            # (only where it lies is needed: a raster given is not held)
     pairs = select_pairs(block, z_mid, settings)
     if not pairs:
         raise InputError(block.source, "no pair of photos overlaps with a useful baseline")
@@ -260,9 +280,8 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
     n_threads = threads or min(4, cpu_count())
     inner = share_of(n_threads, min(n_threads, len(pairs)))
     gray = _GreyPhotos(block, scale, keep=2 * n_threads + 4, mask_glint=settings.mask_glint)
-    if grid.data.size >= 1 << 32:   # the fusion's keys hold a cell index in 32 bits
-        raise SettingsError(f"a DSM of {grid.shape[1]}x{grid.shape[0]} cells is too large; give a larger cell size")
-    geom = GridGeometry.of(grid)
+    if geom.shape[0] * geom.shape[1] >= 1 << 32:   # the fusion's keys hold a cell index in 32 bits
+        raise SettingsError(f"a DSM of {geom.shape[1]}x{geom.shape[0]} cells is too large; give a larger cell size")
 
     def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int, dict[int, float]]:
         il, ir = block.images[pair.left], block.images[pair.right]
@@ -275,7 +294,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
     todo = [pairs[k] for k in order]
     n_points = 0
     with contextlib.ExitStack() as stack:
-        spill = stack.enter_context(CellSpill(grid.shape, spill_dir))
+        spill = stack.enter_context(CellSpill(geom.shape, spill_dir))
         if executor is None:
             pool = stack.enter_context(ThreadPoolExecutor(max_workers=n_threads))
             window = 2 * n_threads
@@ -300,16 +319,16 @@ def build_dsm(block: Block, cell: float | None = None, grid: Raster | None = Non
                 if side in r[3]:
                     gray.glint_share[k] = r[3][side]
         gray.cache.clear()
+        release()                       # the matching's buffers, before the grid-sized stages
         # The tiles go to the cluster only when the spill lies in the run's folder (storage the workers share).
-        medians = spill.medians(executor if spill_dir is not None else None)
-    data, n_out, n_fill = clean_and_fill(medians, grid.cell)
-    del medians
+        data = spill.medians(executor if spill_dir is not None else None)
+    data, n_out, n_fill = clean_and_fill(data, 0.5 * (geom.dx + geom.dy), in_place=True)
     notes = [f"{n_out} outlier cells dropped, {n_fill} hole cells filled"]
     shares = {block.images[k].name: v for k, v in sorted(gray.glint_share.items())}
     if settings.mask_glint and any(shares.values()):
         notes.append(f"glint masked: {100 * max(shares.values()):.2f} % of a photo at most, "
                      f"{100 * float(np.mean(list(shares.values()))):.2f} % on average")
-    return DsmResult(grid.with_data(data), len(pairs), n_points, time.perf_counter() - t0,
+    return DsmResult(geom.raster(data), len(pairs), n_points, time.perf_counter() - t0,
                      notes, shares if settings.mask_glint else {})
 
 
@@ -336,10 +355,17 @@ class GridGeometry:
     dx: float
     dy: float
     shape: tuple[int, int]
+    crs: str | None = None
 
     @classmethod
     def of(cls, grid: Raster) -> "GridGeometry":
-        return cls(grid.x0, grid.y0, grid.dx, grid.dy, tuple(grid.shape))
+        return cls(grid.x0, grid.y0, grid.dx, grid.dy, tuple(grid.shape), grid.crs)
+
+    def raster(self, data: NDArray[np.float64]) -> Raster:
+        """A raster of these cells holding ``data`` (float64, of this shape; it becomes the raster's own)."""
+        if tuple(data.shape) != tuple(self.shape):
+            raise SettingsError(f"raster data has shape {data.shape}, expected {self.shape}")
+        return Raster(data, self.x0, self.y0, self.dx, self.dy, crs=self.crs, copy=False)
 
 
 def _pair_cells(cam_l, pose_l, cam_r, pose_r, depth: tuple[float, float], scale: float, search: tuple[float, float],

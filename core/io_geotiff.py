@@ -141,8 +141,10 @@ def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELL
         invalid = np.isnan(data) if math.isnan(nodata) else data == dtype.type(nodata)
     if mask is not None:
         invalid |= mask
-    values = data.astype(np.float64)
+    values = data if data.dtype == np.float64 else data.astype(np.float64)
+    del data
     values[invalid] = np.nan
+    del invalid
     infinite = np.isinf(values)
     if infinite.any():
         if nodata is None:
@@ -154,7 +156,7 @@ def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELL
     values, x0, y0, dx, dy = _north_up(values, gt, notes)
     crs = _crs(keys, notes)
     keep = nodata if nodata is not None and not math.isinf(nodata) else None
-    return Raster(values, x0, y0, dx, dy, crs=crs, nodata=keep, notes=tuple(notes))
+    return Raster(values, x0, y0, dx, dy, crs=crs, nodata=keep, notes=tuple(notes), copy=False)
 
 
 class _NodataParseFilter(logging.Filter):
@@ -313,7 +315,12 @@ def _read_band(path: str, page: tifffile.TiffPage, band: int, max_cells: int, no
         chunk = page.chunks
         check_cells(path, chunk[1] if len(chunk) > 1 else cols, chunk[0], max_cells, "one strip or tile",
                     bands=contig)
-    return _segments(page, band, np.full((rows, cols), fill, dtype=page.dtype))
+    # Decoded straight into float64 where that holds every value exactly (floats, integers of up to 32
+    # bits): no second grid of the file's type. The fill is the file's type's value of it.
+    kind = np.dtype(page.dtype)
+    exact = kind.kind == "f" or (kind.kind in "iu" and kind.itemsize <= 4)
+    out = np.full((rows, cols), np.asarray(fill).astype(kind).astype(np.float64) if exact else fill, dtype=np.float64 if exact else kind)
+    return _segments(page, band, out)
 
 
 def _segments(page: tifffile.TiffPage, band: int, out: np.ndarray) -> np.ndarray:
@@ -372,8 +379,9 @@ def _crs(keys: dict[int, int], notes: list[str]) -> str | None:
 
 
 def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "float32",
-                  nodata: float | None = None) -> None:
-    """Write ``raster`` as a pixel-is-area GeoTIFF, atomically."""
+                  nodata: float | None = None, z_shift: float = 0.0) -> None:
+    """Write ``raster`` as a pixel-is-area GeoTIFF, atomically; ``z_shift`` is added to the heights as they
+    are written (a local frame's origin: no shifted copy of the grid)."""
     path = os.fspath(path)
     if dtype not in _DTYPES:
         raise SettingsError(f"GeoTIFF sample type must be one of {sorted(_DTYPES)}, got {dtype!r}")
@@ -381,12 +389,17 @@ def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "fl
     if nodata is None:
         nodata = raster.nodata if raster.nodata is not None else (-32768.0 if dtype == "int16" else -9999.0)
     if dtype == "int16":
-        values = np.where(np.isfinite(raster.data), raster.data, nodata)
+        shifted = raster.data + z_shift if z_shift else raster.data
+        values = np.where(np.isfinite(shifted), shifted, nodata)
         out = np.clip(np.rint(values), -32768, 32767).astype(np_type)
         del values
-    else:                                   # cast first: one grid of the file's type, not two of float64
-        out = raster.data.astype(np_type)
-        out[~np.isfinite(raster.data)] = nodata
+    else:                                   # by bands: one grid of the file's type, not two of float64
+        out = np.empty(raster.shape, np_type)
+        band = max(1, (1 << 18) // max(1, raster.shape[1]))
+        for r in range(0, raster.shape[0], band):
+            rows = raster.data[r:r + band]
+            got = rows + z_shift if z_shift else rows
+            out[r:r + band] = np.where(np.isfinite(got), got, nodata)
     keys = [1, 1, 0, 0]
     entries = [(_KEY_RASTER, _PIXEL_IS_AREA)]
     code = epsg_of(raster.crs)

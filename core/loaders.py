@@ -119,6 +119,9 @@ def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np
     else:
         raise InputError(path, f"unknown DSM format (expected one of {', '.join(DSM_SUFFIXES)})")
     o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
-    # One replace: into the block's frame and tagged with its file (each replace copies the grid).
-    return replace(raster, data=raster.data + (-o[2]) if o[2] else raster.data, x0=raster.x0 + (-o[0]),
-                   y0=raster.y0 + (-o[1]), source=path)
+    # Into the block's frame and tagged with its file: the raster just read is this function's own, so its
+    # heights are shifted where they are (no second grid).
+    data = raster.data
+    if o[2]:
+        data -= o[2]
+    return replace(raster, data=data, x0=raster.x0 + (-o[0]), y0=raster.y0 + (-o[1]), source=path, copy=False)

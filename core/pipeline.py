@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import Executor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -29,7 +29,7 @@ from .atomic import atomic_path, read_json, write_json
 from .block import Block, BlockImage
 from .checks import check_block, check_overlap, crs_note, validate
 from .convergence import best_iteration, divergence, surface_change
-from .dsm import build_dsm, estimate_z_range
+from .dsm import GridGeometry, build_dsm, estimate_z_range
 from .fusion import clean_spills
 from .errors import InputError
 from .io_colmap import write_colmap
@@ -37,6 +37,7 @@ from .io_geotiff import write_geotiff
 from .io_metashape import write_metashape_xml
 from .limits import DEFAULT_MAX_CELLS, DEFAULT_MAX_PIXELS
 from .loaders import load_dsm
+from .memory import release
 from .outputs import check_output
 from .photowarp import warp_block
 from .progress import CancelCheck, Progress, check_cancel
@@ -67,9 +68,9 @@ Then continue the loop with the same command plus --resume-with DEM.tif.
 """
 
 def _save_dsm(raster: Raster, block: Block, path: str) -> None:
-    """Write a local-frame DSM back in the block's coordinates."""
+    """Write a local-frame DSM back in the block's coordinates (the heights shifted as they are written)."""
     o = block.origin
-    write_geotiff(raster.shifted(o[0], o[1], o[2]), path)
+    write_geotiff(replace(raster, x0=raster.x0 + o[0], y0=raster.y0 + o[1], copy=False), path, z_shift=float(o[2]))
 
 
 def _load_local(path: str, block: Block) -> Raster:
@@ -89,7 +90,7 @@ class _Run:
     cancelled: CancelCheck | None
     reference: Raster | None
     z_range: tuple[float, float] | None = None
-    grid: Raster | None = None
+    grid: GridGeometry | None = None    # the cells every matched DSM fills (iteration 0's), or None
     positions: dict | None = None       # camera positions (read_positions), the datum of any re-orientation
     prior: tuple | None = None          # (M, 3) positions, (M,) sigmas in the local frame: retriangulate's datum
     executor: Executor | None = None    # where photos are warped and pairs matched (core.cluster); None: threads
@@ -105,14 +106,20 @@ class _Run:
                               f"iteration {k}: {label} {done}/{total}" + (f" {unit}" if unit else ""))
         return cb
 
-    def finish_iteration(self, k: int, st: dict) -> Raster:
-        """Read back what was written (float32 on disk), so fresh and resumed runs go on identically;
-        the iteration's statistics (a dict, with the accuracy when there is a reference) join the report."""
-        dsm = _load_local(self.folder.dsm(k), self.block)
+    def dsm(self, k: int) -> Raster:
+        """Iteration ``k``'s DSM as written (float32 on disk), in the block's frame: every step reads it
+        back, so fresh and resumed runs go on identically. Read when needed and let go after, so no
+        step holds more than the DSMs it works on (a survey's DSM is hundreds of MB)."""
+        release()
+        return _load_local(self.folder.dsm(k), self.block)
+
+    def finish_iteration(self, k: int, st: dict) -> None:
+        """The iteration's statistics (a dict, with the accuracy when there is a reference) join the report."""
         if self.reference is not None:
+            dsm = self.dsm(k)
             st["accuracy"] = compare_surfaces(dsm, self.reference, _level(self, dsm), gsd=self.report["gsd"])
+            del dsm
         self.report["iterations"].append(st)
-        return dsm
 
 
 def run_correction(block: Block, out: str, settings: CorrectionSettings, provisional_dsm: Raster | str | None = None,
@@ -150,7 +157,8 @@ def run_correction(block: Block, out: str, settings: CorrectionSettings, provisi
                    cancelled, reference, positions=positions, executor=executor)
         _reorient_first(run)
         t_run = time.perf_counter()
-        outcome = _iterate(run, _provisional(run, provisional_dsm), resume_with)
+        _provisional(run, provisional_dsm)
+        outcome = _iterate(run, resume_with)
         if outcome is None:                                 # waiting for an external DSM
             return report
         status, diverged = outcome
@@ -245,14 +253,14 @@ def _tolerance(settings: CorrectionSettings, gsd: float) -> float:
     return settings.tolerance if settings.tolerance is not None else gsd
 
 
-def _iterate(run: _Run, prev: Raster, resume_with: Raster | None) -> tuple[str, str | None] | None:
+def _iterate(run: _Run, resume_with: Raster | None) -> tuple[str, str | None] | None:
     """Iterations 1..K until converged, diverged or done: (status, why it diverged); None while waiting."""
     s = run.settings
     tol = _tolerance(s, run.report["gsd"])
     last = 1 if s.mode == "direct" else s.iterations
     for k in range(1, last + 1):
         finished = run.folder.is_finished(k)
-        st = _iteration(run, k, prev, resume_with)
+        st = _iteration(run, k, resume_with)
         if st is None:
             return None
         if isinstance(st, str):
@@ -260,7 +268,7 @@ def _iterate(run: _Run, prev: Raster, resume_with: Raster | None) -> tuple[str, 
         if finished and s.reorient == "retriangulate":
             _poses_of(run, k)
         resume_with = None
-        prev = run.finish_iteration(k, st.to_dict())
+        run.finish_iteration(k, st.to_dict())
         diverged = divergence(run.report["iterations"]) if s.stop_on_divergence else None
         if diverged:
             return "stopped", diverged
@@ -278,8 +286,9 @@ def _photos_root(block: Block) -> str | None:
     return None
 
 
-def _provisional(run: _Run, provisional_dsm: Raster | None) -> Raster:
-    """Iteration 0, the provisional DSM: given, or matched from the original photos."""
+def _provisional(run: _Run, provisional_dsm: Raster | None) -> None:
+    """Iteration 0, the provisional DSM: given, or matched from the original photos (written to disk;
+    the run keeps its grid and height range)."""
     f = run.folder
     z_range = run.settings.z_range
     if not f.is_finished(0):
@@ -308,20 +317,22 @@ def _provisional(run: _Run, provisional_dsm: Raster | None) -> Raster:
         write_json(f.stats(0), {"iteration": 0, **source, "valid_share": float(dsm0.valid.mean()),
                                 "seconds": round(time.perf_counter() - t0, 2),
                                 "z_range": list(z_range) if z_range else None})
+        del dsm0
+        res = None
     st0 = read_json(f.stats(0))
-    prev = run.finish_iteration(0, st0)
+    run.finish_iteration(0, st0)
+    prev = run.dsm(0)
     if z_range is None:
-        z_range = tuple(st0["z_range"]) if st0.get("z_range") else (float(np.nanpercentile(prev.data, 1)),
-                                                                       float(np.nanpercentile(prev.data, 99)))
+        z_range = tuple(st0["z_range"]) if st0.get("z_range") else _percentiles(prev, (1, 99))
     run.z_range = z_range
     cell = run.settings.cell
-    run.grid = prev if cell is None or abs(prev.cell - cell) < 1e-9 else None
-    return prev
+    run.grid = GridGeometry.of(prev) if cell is None or abs(prev.cell - cell) < 1e-9 else None
 
 
-def _iteration(run: _Run, k: int, prev: Raster, resume_with: Raster | None) -> IterationStats | str | None:
+def _iteration(run: _Run, k: int, resume_with: Raster | None) -> IterationStats | str | None:
     """Iteration ``k`` (resumed when finished): its statistics; None while waiting for an external DSM;
-    why, when the new DSM came out empty (nothing of the iteration is kept)."""
+    why, when the new DSM came out empty (nothing of the iteration is kept). The last iteration's DSM is
+    read from disk where it is needed (the warp, the change) and not held while the photos are matched."""
     s, f = run.settings, run.folder
     if f.is_finished(k):
         return IterationStats.from_dict(read_json(f.stats(k)))
@@ -334,18 +345,23 @@ def _iteration(run: _Run, k: int, prev: Raster, resume_with: Raster | None) -> I
                         cancelled=run.cancelled, executor=run.executor, spill_dir=_spill_dir(f, k))
         new, st.dsm = res.raster, asdict(res.stats())
     else:
-        warped = _warp_iteration(run, k, prev, st)
+        prev = run.dsm(k - 1)
+        search = _widen(run.z_range, prev)
+        warped = _warp_iteration(run, k, prev, st)          # (it takes ``prev`` over: filled in place)
+        del prev
         st.warp_seconds = round(time.perf_counter() - t0, 2)
         if s.reorient == "retriangulate":
             warped = _retriangulated(run, k, warped, st)
         new = _external_dsm(run, k, warped, st, resume_with) if s.dsm_source == "external" else \
-            _matched(run, k, warped, prev, st)
+            _matched(run, k, warped, search, st)
         if new is None:
             return None
     if not new.valid.any():
         return f"iteration {k}'s DSM came out empty (no cell matched); nothing of it was kept"
     _save_dsm(new, run.block, f.dsm(k))
+    prev = run.dsm(k - 1)
     st.change = surface_change(new, prev, _level(run, new))
+    del prev
     st.valid_share = float(new.valid.mean())
     st.seconds = round(time.perf_counter() - t0, 2)
     write_json(f.stats(k), st.to_dict())
@@ -360,19 +376,20 @@ def _spill_dir(f: RunFolder, k: int) -> str:
     return folder
 
 
-def _matched(run: _Run, k: int, warped: Block, prev: Raster, st: IterationStats) -> Raster:
-    """The embedded matcher's DSM of iteration ``k``'s warped photos (over-relaxed when asked)."""
+def _matched(run: _Run, k: int, warped: Block, search: tuple[float, float], st: IterationStats) -> Raster:
+    """The embedded matcher's DSM of iteration ``k``'s warped photos, over the heights ``search``
+    (over-relaxed when asked)."""
     s = run.settings
     t1 = time.perf_counter()
     check_cancel(run.cancelled, "the DSM of the warped photos")
-    res = build_dsm(warped, grid=run.grid, cell=s.cell, z_range=_widen(run.z_range, prev), settings=s.match,
+    res = build_dsm(warped, grid=run.grid, cell=s.cell, z_range=search, settings=s.match,
                     threads=s.threads, progress=run.stage(k, "matching", "pairs"), cancelled=run.cancelled,
                     executor=run.executor, spill_dir=_spill_dir(run.folder, k))
     new, st.dsm = res.raster, asdict(res.stats())
     st.dsm_seconds = round(time.perf_counter() - t1, 2)
     if new.valid.any() and s.relaxation != 1.0:
         _save_dsm(res.raster, run.block, run.folder.matched_dsm(k))
-        new = _relaxed(new, prev, _level(run, new), s.relaxation)
+        new = _relaxed(new, run.dsm(k - 1), _level(run, new), s.relaxation)
     return new
 
 
@@ -416,9 +433,48 @@ def _relaxed(new: Raster, prev: Raster, water_level: float | np.ndarray, omega: 
     return new.with_data(data)
 
 
+def _percentiles(raster: Raster, q: tuple[float, float], bins: int = 1 << 16) -> tuple[float, float]:
+    """Percentiles of the valid cells, as ``np.nanpercentile`` (linear) gives them, without a copy of the grid.
+
+    A histogram of the heights by bands of rows finds the bin of each order statistic needed; a second
+    pass takes the few heights of those bins and sorts them."""
+    data = raster.data
+    flat = data.reshape(-1)
+    lo, hi = float(np.fmin.reduce(flat)), float(np.fmax.reduce(flat))
+    if not lo < hi:                                     # one height (or none)
+        return lo, lo
+    band = max(1, (1 << 20) // max(1, data.shape[1]))
+    counts = np.zeros(bins, np.int64)
+    edges = np.linspace(lo, hi, bins + 1)              # np.histogram's edges for these bins and range
+    for r in range(0, data.shape[0], band):
+        v = data[r:r + band]
+        counts += np.histogram(v[np.isfinite(v)], bins=bins, range=(lo, hi))[0]
+    n = int(counts.sum())
+    cum = np.cumsum(counts)
+    out = []
+    for p in q:
+        qq = p / 100.0
+        pos = n * qq + (1.0 + qq * (1.0 - 1.0 - 1.0)) - 1.0      # numpy's virtual index (linear method)
+        ranks = (int(np.floor(pos)), int(np.ceil(pos)))
+        found = []
+        for k in ranks:
+            b = int(np.searchsorted(cum, k, side="right"))     # the bin holding the k-th height (0-based)
+            below = int(cum[b - 1]) if b else 0
+            # np.histogram's bins are half-open but the last, which holds its upper edge.
+            a_, b_ = edges[b], edges[b + 1]
+            vals = [data[r:r + band][(data[r:r + band] >= a_) & ((data[r:r + band] < b_) | (b == bins - 1)
+                                                                 & (data[r:r + band] <= b_))]
+                    for r in range(0, data.shape[0], band)]
+            found.append(float(np.sort(np.concatenate(vals))[k - below]))
+        t = pos - ranks[0]
+        a_, b_ = found
+        out.append(b_ - (b_ - a_) * (1.0 - t) if t >= 0.5 else a_ + (b_ - a_) * t)   # numpy's lerp
+    return out[0], out[1]
+
+
 def _widen(z_range: tuple[float, float], prev: Raster) -> tuple[float, float]:
     """The matcher's search heights for the next iteration: last DSM's range, deepened."""
-    lo, hi = float(np.nanpercentile(prev.data, 0.5)), float(np.nanpercentile(prev.data, 99.5))
+    lo, hi = _percentiles(prev, (0.5, 99.5))
     lo, hi = min(lo, z_range[0]), max(hi, z_range[1])
     return lo - 0.3 * (hi - lo) - 0.5, hi + 0.5
 
@@ -427,7 +483,8 @@ def _warp_iteration(run: _Run, k: int, dsm: Raster, st: IterationStats) -> Block
     """Warp the original photos with ``dsm`` into iteration ``k``'s images; the warped block points at them."""
     s, f = run.settings, run.folder
     band = int(np.ceil(0.1 * max(dsm.shape)))       # carry the DSM's edges out by 10% of its size
-    stats = warp_block(run.block, RaycastGrid(extended(dsm, band)), run.surface, s.ior, f.images(k),
+    # ``dsm`` is filled in place (the caller lets go of it): one grid, not two, on a survey's DSM.
+    stats = warp_block(run.block, RaycastGrid(extended(dsm, band, in_place=True)), run.surface, s.ior, f.images(k),
                        f.warp_stats(k), s.warp, threads=s.threads, progress=run.stage(k, "warp", "photos"),
                        cancelled=run.cancelled, executor=run.executor)
     st.warp = WarpSummary.of_photos(stats)

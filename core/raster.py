@@ -8,7 +8,7 @@ centre of its cell. Readers of pixel-is-point files (GeoTIFF RasterPixelIsPoint,
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field, replace
+from dataclasses import InitVar, dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -30,8 +30,10 @@ class Raster:
     nodata: float | None = None  # the value used for NaN cells when written to a file
     source: str | None = field(default=None, compare=False, repr=False)   # the file it was read from
     notes: tuple[str, ...] = field(default=(), compare=False, repr=False)  # what its reader noticed in the file
+    #: False: the array given is the raster's own from now on (nobody else writes to it): not copied.
+    copy: InitVar[bool] = True
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, copy: bool = True) -> None:
         data = np.asarray(self.data, dtype=np.float64)
         if data.ndim != 2 or data.size == 0:
             raise SettingsError(f"raster must be a non-empty 2-D array, got shape {data.shape}")
@@ -39,7 +41,8 @@ class Raster:
             raise SettingsError(f"raster cell size ({self.dx}, {self.dy}) must be positive")
         if not (np.isfinite(self.x0) and np.isfinite(self.y0)):
             raise SettingsError("raster origin is not finite")
-        data = data.copy()
+        if copy or data is not self.data or not data.flags.writeable or not data.flags.c_contiguous:
+            data = data.copy()
         data[~np.isfinite(data)] = np.nan
         if self.nodata is not None:
             data[data == self.nodata] = np.nan
@@ -126,18 +129,21 @@ class Raster:
 
     def shifted(self, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0) -> "Raster":
         """The same raster moved by (dx, dy, dz): e.g. into or out of a block's local frame."""
-        return replace(self, data=self.data + dz, x0=self.x0 + dx, y0=self.y0 + dy)
+        return replace(self, data=self.data + dz, x0=self.x0 + dx, y0=self.y0 + dy, copy=False)
 
-    def with_data(self, data: ArrayLike) -> "Raster":
-        """Other values on the same grid (a derived raster: it no longer comes from the file, nor its notes)."""
+    def with_data(self, data: ArrayLike, copy: bool = True) -> "Raster":
+        """Other values on the same grid (a derived raster: it no longer comes from the file, nor its notes).
+
+        ``copy=False``: ``data`` (float64) becomes the raster's own, not copied (a grid-sized array less
+        on a survey's DSM); the caller must not write to it afterwards."""
         data = np.asarray(data, dtype=np.float64)
         if data.shape != self.shape:
             raise SettingsError(f"new raster data has shape {data.shape}, expected {self.shape}")
-        return replace(self, data=data, source=None, notes=())
+        return replace(self, data=data, source=None, notes=(), copy=copy)
 
     @classmethod
     def empty(cls, xmin: float, ymax: float, cols: int, rows: int, cell: float, crs: str | None = None) -> "Raster":
-        return cls(np.full((rows, cols), np.nan), xmin, ymax, cell, cell, crs)
+        return cls(np.full((rows, cols), np.nan), xmin, ymax, cell, cell, crs, copy=False)
 
 
 def bilinear(data: NDArray[np.float64], col: NDArray[np.float64], row: NDArray[np.float64],
@@ -227,25 +233,32 @@ def _grow_rings(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int 
     cells = cells[np.argsort(dist[cells], kind="stable")]
     ring = dist[cells]
     cuts = np.flatnonzero(np.r_[True, ring[1:] != ring[:-1], True])
-    padded = np.full((h + 2, w + 2), np.nan)
-    padded[1:-1, 1:-1] = data
-    flat = padded.ravel()
-    at = (cells // w + 1) * (w + 2) + cells % w + 1                     # the cells in the padded grid
-    steps = np.array([dr * (w + 2) + dc for dr, dc in _NEIGHBOURS])
+    del dist, ring
+    # The cells themselves, not a padded copy of the grid: neighbours off the grid are taken as nodata.
+    work = data if data.flags.c_contiguous else np.ascontiguousarray(data)
+    flat = work.reshape(-1)
+    dr = np.array([d[0] for d in _NEIGHBOURS])
+    dc = np.array([d[1] for d in _NEIGHBOURS])
     for a, b in zip(cuts[:-1], cuts[1:]):
-        near = flat[at[a:b, None] + steps[None, :]]
+        at = cells[a:b]
+        r, c = at // w, at % w
+        rr, cc = r[:, None] + dr[None, :], c[:, None] + dc[None, :]
+        inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+        near = np.where(inside, flat[np.where(inside, rr * w + cc, 0)], np.nan)
         ok = np.isfinite(near)
-        flat[at[a:b]] = np.where(ok, near, 0.0).sum(axis=1) / ok.sum(axis=1)
-    data[...] = padded[1:-1, 1:-1]
+        flat[at] = np.where(ok, near, 0.0).sum(axis=1) / ok.sum(axis=1)
+    if work is not data:
+        data[...] = work
 
 
-def extended(raster: Raster, cells: int) -> Raster:
+def extended(raster: Raster, cells: int, in_place: bool = False) -> Raster:
     """The raster grown outwards by up to ``cells`` cells (edge values carried out, holes closed).
 
     For the photo warp only: rays near the edge of the matched area, and refracted rays
     that pass under its edge, then still meet a plausible surface instead of leaving a
-    band of unmoved pixels that would bias the next DSM.
+    band of unmoved pixels that would bias the next DSM. ``in_place``: ``raster``'s own cells are
+    filled (for a caller that lets go of it; no second grid).
     """
-    data = raster.data.copy()
+    data = raster.data if in_place else raster.data.copy()
     grow_into(data, ~np.isfinite(data), rounds=cells)
-    return raster.with_data(data)
+    return raster.with_data(data, copy=False)

@@ -58,31 +58,44 @@ def _block_max(a: NDArray[np.float64], f: int) -> NDArray[np.float64]:
     return a.reshape(a.shape[0] // f, f, a.shape[1] // f, f).max(axis=(1, 3))
 
 
+def _tile_bounds(data: NDArray[np.float64], rows: int = 512) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(lowest, highest) surface value of every finest tile: the 3x3 min (nodata = -inf) and max
+    (nodata = +inf) of the cells, taken over each tile. By bands of ``rows`` rows (a multiple of the
+    tile) read with one row more on each side: the whole grid's result, with band-sized temporaries."""
+    h = data.shape[0]
+    kernel = np.ones((3, 3), np.uint8)
+    low, high = [], []
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        a0, a1 = max(0, r0 - 1), min(h, r1 + 1)
+        sub = data[a0:a1]
+        valid = np.isfinite(sub)
+        work = np.where(valid, sub, -np.inf)
+        work = cv2.erode(work, kernel, dst=work, borderType=cv2.BORDER_REPLICATE)
+        np.negative(work, out=work)
+        low.append(-_block_max(work[r0 - a0:r1 - a0], _BASE_TILE))
+        np.copyto(work, sub)
+        work[~valid] = np.inf
+        work = cv2.dilate(work, kernel, dst=work, borderType=cv2.BORDER_REPLICATE)
+        high.append(_block_max(work[r0 - a0:r1 - a0], _BASE_TILE))
+    return np.concatenate(low), np.concatenate(high)
+
+
 class RaycastGrid:
     """A raster prepared for ray casting (build once, intersect many times)."""
 
     def __init__(self, raster: Raster) -> None:
         self.raster = raster
         data = raster.data
-        valid = np.isfinite(data)
-        if not valid.any():
+        flat = data.reshape(-1)
+        self.zmin = float(np.fmin.reduce(flat))             # (NaN-skipping: no copy of the grid)
+        self.zmax = float(np.fmax.reduce(flat))
+        if not np.isfinite(self.zmin):
             raise SettingsError("the DSM has no valid cell to cast rays onto")
-        self.zmin = float(np.min(data[valid]))
-        self.zmax = float(np.max(data[valid]))
-        # Highest surface value reachable from each cell's bilinear patch: 3x3 max, nodata = +inf (one
-        # grid-sized temporary at a time: a survey's DSM is large).
-        kernel = np.ones((3, 3), np.uint8)
-        work = np.where(valid, data, -np.inf)
-        work = cv2.erode(work, kernel, dst=work, borderType=cv2.BORDER_REPLICATE)
-        np.negative(work, out=work)
-        #: Lowest surface value of each finest tile (a ray below it is under the surface there).
-        self.tile_min = -_block_max(work, _BASE_TILE)
-        np.copyto(work, data)
-        work[~valid] = np.inf
-        del valid
-        work = cv2.dilate(work, kernel, dst=work, borderType=cv2.BORDER_REPLICATE)
-        levels = [_block_max(work, _BASE_TILE)]
-        del work
+        #: Lowest surface value of each finest tile (a ray below it is under the surface there), and the
+        #: highest value reachable from each cell's bilinear patch (3x3 max, nodata = +inf) by finest tiles.
+        self.tile_min, finest = _tile_bounds(data)
+        levels = [finest]
         while max(levels[-1].shape) > 1:
             levels.append(_block_max(levels[-1], _FACTOR))
         self.levels = levels

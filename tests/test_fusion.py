@@ -146,3 +146,10 @@ def test_clean_and_fill_by_tiles_equals_the_whole_grid():
             got, bad, fill = clean_and_fill(z, 0.1, tile=tile, max_region=0)
             assert (bad, fill) == (bad_w, fill_w), tile
             assert np.array_equal(got, whole, equal_nan=True), tile
+        # In place (the grid's own cells rewritten while later tiles still read their margins from it):
+        # the same, with tiles smaller than the margin too (several rows of tiles held back at once).
+        for tile in (64, 128, 512, 1 << 20):
+            mine = z.copy()
+            got, bad, fill = clean_and_fill(mine, 0.1, tile=tile, max_region=0, in_place=True)
+            assert got is mine and (bad, fill) == (bad_w, fill_w), tile
+            assert np.array_equal(got, whole, equal_nan=True), tile
