@@ -36,9 +36,11 @@ def best_iteration(iterations: list[dict]) -> int:
     return min(ch)[1] if ch else iterations[-1]["iteration"]
 
 
-def surface_change(new: Raster, old: Raster, water_level) -> SurfaceChange:
+def surface_change(new: Raster, old, water_level) -> SurfaceChange:
     """Change of the submerged DSM between two iterations (new − old, at ``new``'s cells).
 
+    ``old``: a :class:`~.raster.Raster`, or anything that samples as one (:class:`~.loaders.DsmFile`: a DSM
+    on disk, read a window of rows for each band).
     ``water_level``: a number, or the water's height per cell of ``new`` (an array of its shape).
     By bands of rows (about 260 000 cells each), so it needs no grid-sized temporaries.
     """

@@ -156,7 +156,7 @@ def _local_median(data: NDArray[np.float64], scale: int, base: float | None = No
 
 #: clean_and_fill works on tiles of this many cells a side, each read with a margin of ``CLEAN_HALO`` cells
 #: (more than any island or hole it judges, and than its filters reach), so memory does not grow with the grid.
-CLEAN_TILE = 1024
+CLEAN_TILE = 512
 CLEAN_HALO = 128
 #: A grid of at most this many cells is cleaned as one region (no margins to redo; about 200 MB at the peak).
 CLEAN_MAX_REGION = 4_000_000
@@ -209,9 +209,13 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
         held.append((r0, band))
         # Rows the next row of tiles no longer reads (its margin starts ``halo`` rows above it) are final.
         upto = h if r1 >= h else max(0, r1 - halo) // 2 * 2
-        while held and held[0][0] + len(held[0][1]) <= upto:
+        while held and held[0][0] < upto:
             a, rows = held.popleft()
-            out[a:a + len(rows)] = rows
+            n = min(len(rows), upto - a)
+            out[a:a + n] = rows[:n]
+            if n < len(rows):                  # the rows the next margin still reads: held on
+                held.appendleft((a + n, rows[n:].copy()))
+                break
     while held:
         a, rows = held.popleft()
         out[a:a + len(rows)] = rows

@@ -71,7 +71,7 @@ class CellSpill:
         cuts = np.flatnonzero(np.r_[True, tile[1:] != tile[:-1], True])
         for a, b in zip(cuts[:-1], cuts[1:]):
             with open(self.path(int(tile[a])), "ab") as fh:
-                fh.write(entries[a:b].tobytes())
+                fh.write(memoryview(entries[a:b]).cast("B"))
         self.entries += int(idx.size)
 
     def medians(self, executor: Executor | None = None) -> NDArray[np.float64]:

@@ -64,6 +64,7 @@ _LOSSY = _JPEG | {34887, 50001, 34712, 33003, 33005}   # JPEG, LERC, WebP, JPEG 
 _SUBFILE_REDUCED, _SUBFILE_MASK = 1, 4
 _MAX_PAGES = 256               # IFDs looked through for the full-resolution image and its mask
 _DTYPES = {"float32": np.float32, "float64": np.float64, "int16": np.int16}
+_TILE = 256                    # the side of the tiles a DSM is written in
 
 
 def _geokeys(tags: dict) -> dict[int, int]:
@@ -100,13 +101,38 @@ def geotiff_crs(path: str | os.PathLike[str]) -> str | None:
         return None
 
 
+def geotiff_grid(path: str | os.PathLike[str]) -> tuple[float, float, float, float, int, int]:
+    """(x0, y0, dx, dy, rows, cols) of the north-up raster :func:`read_geotiff` reads, from the header alone."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise InputError(path, "GeoTIFF does not exist")
+    try:
+        with _quiet_nodata_parse(), tifffile.TiffFile(path) as tif:
+            page, _ = _full_resolution(path, tif, [])
+            tags = {t.code: t.value for t in page.tags.values()}
+            rows, cols = (int(v) for v in page.shaped[2:4])
+            gt = _geotransform(path, tags, _geokeys(tags), (rows, cols))
+    except (InputError, SettingsError):
+        raise
+    except Exception as exc:  # tifffile raises many types on damaged files
+        raise InputError(path, f"not a readable TIFF (truncated or damaged: {exc})") from None
+    x0, a, _b, y0, _d, e = gt
+    if a < 0:
+        x0, a = x0 + cols * a, -a
+    if e > 0:
+        y0, e = y0 + rows * e, -e
+    return float(x0), float(y0), float(a), float(-e), rows, cols
+
+
 def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELLS,
-                 band: int | None = None) -> Raster:
+                 band: int | None = None, rows: tuple[int, int] | None = None) -> Raster:
     """Read one band (``band``, 1-based; default 1) of a GeoTIFF as a north-up :class:`Raster`.
 
     Raises :class:`InputError` naming the file on any problem. The size declared in the
     header and the georeference are checked before anything is decoded (``max_cells``),
     and of a band-interleaved file only the strips or tiles of the band are decoded.
+    ``rows`` (first, end), in the north-up raster's rows: only those rows (a window of the whole
+    width, georeferenced as such), decoding only the strips or tiles that hold them.
     ``Raster.notes`` says what was noticed on the way.
     """
     path = os.fspath(path)
@@ -121,6 +147,9 @@ def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELL
             tags = {t.code: t.value for t in page.tags.values()}
             keys = _geokeys(tags)
             gt = _geotransform(path, tags, keys, page.shaped[2:4])
+            window = _file_rows(path, rows, page.shaped[2], gt)
+            if window[0]:                   # the window's top edge (rows run south or north)
+                gt = (gt[0], gt[1], gt[2], gt[3] + window[0] * gt[5], gt[4], gt[5])
             _check_codec(path, page)
             if page.dtype is None or np.dtype(page.dtype).kind not in "fiu":
                 raise InputError(path, f"unsupported sample type {page.dtype} (bits {page.bitspersample}, "
@@ -128,8 +157,8 @@ def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELL
             dtype = np.dtype(page.dtype)
             nodata = _nodata(path, tags.get(_TAG_NODATA), dtype, notes)
             data = _read_band(path, page, band or 1, max_cells, notes, given=band is not None,
-                              fill=0 if nodata is None else nodata)   # what GDAL puts in an empty tile
-            mask = _mask(path, mask_page, data.shape, notes)
+                              fill=0 if nodata is None else nodata, rows=window)   # GDAL's empty-tile value
+            mask = _mask(path, mask_page, tuple(page.shaped[2:4]), notes, window)
     except (InputError, SettingsError):
         raise
     except Exception as exc:  # tifffile raises many types on damaged files
@@ -151,7 +180,7 @@ def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELL
             raise InputError(path, f"{int(infinite.sum())} cells are infinite and no nodata value is declared")
         notes.append(f"{int(infinite.sum())} infinite cells read as no data")
         values[infinite] = np.nan
-    if not np.isfinite(values).any():
+    if rows is None and not np.isfinite(values).any():        # (a window may hold none)
         raise InputError(path, "raster has no valid cell (all nodata)")
     values, x0, y0, dx, dy = _north_up(values, gt, notes)
     crs = _crs(keys, notes)
@@ -297,11 +326,23 @@ def _nodata(path: str, raw, dtype: np.dtype, notes: list[str]) -> float | None:
     return float(int(value))
 
 
+def _file_rows(path: str, rows: tuple[int, int] | None, height: int, gt: tuple[float, ...]) -> tuple[int, int]:
+    """The file's rows (first, end) holding the north-up rows ``rows`` (all of them for None)."""
+    if rows is None:
+        return 0, height
+    r0, r1 = (int(v) for v in rows)
+    if not 0 <= r0 < r1 <= height:
+        raise SettingsError(f"rows {r0}:{r1} are not within the {height} rows of {os.path.basename(path)}")
+    return (height - r1, height - r0) if gt[5] > 0 else (r0, r1)     # rows running north: counted from below
+
+
 def _read_band(path: str, page: tifffile.TiffPage, band: int, max_cells: int, notes: list[str], given: bool,
-               fill: float) -> np.ndarray:
-    """Band ``band`` of ``page`` as (rows, cols), refused before decoding when over ``max_cells``."""
-    separate, depth, rows, cols, contig = page.shaped
-    check_cells(path, cols, rows, max_cells, "raster")
+               fill: float, rows: tuple[int, int] | None = None) -> np.ndarray:
+    """Band ``band`` of ``page`` as (rows, cols) (only the file rows ``rows``: first, end), refused before
+    decoding when over ``max_cells``."""
+    separate, depth, height, cols, contig = page.shaped
+    first, end = rows if rows is not None else (0, height)
+    check_cells(path, cols, end - first, max_cells, "raster")
     if depth != 1:
         raise InputError(path, f"a volume of {depth} image planes is not a DSM")
     bands = separate * contig
@@ -319,15 +360,26 @@ def _read_band(path: str, page: tifffile.TiffPage, band: int, max_cells: int, no
     # bits): no second grid of the file's type. The fill is the file's type's value of it.
     kind = np.dtype(page.dtype)
     exact = kind.kind == "f" or (kind.kind in "iu" and kind.itemsize <= 4)
-    out = np.full((rows, cols), np.asarray(fill).astype(kind).astype(np.float64) if exact else fill, dtype=np.float64 if exact else kind)
-    return _segments(page, band, out)
+    out = np.full((end - first, cols), np.asarray(fill).astype(kind).astype(np.float64) if exact else fill,
+                  dtype=np.float64 if exact else kind)
+    return _segments(page, band, out, first)
 
 
-def _segments(page: tifffile.TiffPage, band: int, out: np.ndarray) -> np.ndarray:
-    """Decode into ``out`` the strips or tiles of ``page`` that hold ``band``, one at a time (empty ones: left)."""
+def _segments(page: tifffile.TiffPage, band: int, out: np.ndarray, first: int = 0) -> np.ndarray:
+    """Decode into ``out`` the strips or tiles of ``page`` that hold ``band``, one at a time (empty ones: left);
+    ``out`` holds the file's rows from ``first`` on (only the strips or tiles reaching them are decoded)."""
     separate, _depth, rows, cols, contig = page.shaped
+    end = first + out.shape[0]
     per_plane = len(page.dataoffsets) // separate
-    wanted = list(range((band - 1) * per_plane, band * per_plane) if separate > 1 else range(len(page.dataoffsets)))
+    plane = (band - 1) * per_plane if separate > 1 else 0
+    chunk_rows = int(page.chunks[0])                            # rows of a strip or of a tile
+    across = -(-cols // int(page.tilewidth)) if page.is_tiled else 1
+
+    def reaches(i: int) -> bool:            # does segment i hold any of the rows first..end?
+        y = (i - plane) // across * chunk_rows
+        return y < end and y + chunk_rows > first
+
+    wanted = [i for i in range(plane, plane + per_plane if separate > 1 else len(page.dataoffsets)) if reaches(i)]
     sample = band - 1 if contig > 1 else 0
     decodeargs = {"_fullsize": page.is_tiled}
     if page.compression in _JPEG:
@@ -339,7 +391,9 @@ def _segments(page: tifffile.TiffPage, band: int, out: np.ndarray) -> np.ndarray
         segment, (_s, _d, y, x, _c), _shape = page.decode(*item, **decodeargs)
         if segment is not None:
             block = segment[0, :rows - y, :cols - x, sample]
-            out[y:y + block.shape[0], x:x + block.shape[1]] = block
+            a, b = max(y, first), min(y + block.shape[0], end)
+            if a < b:
+                out[a - first:b - first, x:x + block.shape[1]] = block[a - y:b - y]
 
     fh = page.parent.filehandle
     workers = min(page.maxworkers, inner_threads(), len(wanted))
@@ -354,12 +408,15 @@ def _segments(page: tifffile.TiffPage, band: int, out: np.ndarray) -> np.ndarray
     return out
 
 
-def _mask(path: str, page: tifffile.TiffPage | None, shape: tuple[int, int], notes: list[str]) -> np.ndarray | None:
-    """Cells a GDAL internal mask marks invalid (True), or None without a mask of the image's size."""
-    if page is None or tuple(page.shaped[2:4]) != shape or page.shaped[0] * page.shaped[4] != 1:
+def _mask(path: str, page: tifffile.TiffPage | None, shape: tuple[int, int], notes: list[str],
+          rows: tuple[int, int] | None = None) -> np.ndarray | None:
+    """Cells a GDAL internal mask marks invalid (True), or None without a mask of the image's size
+    (``shape``; only the file rows ``rows``: first, end)."""
+    if page is None or tuple(page.shaped[2:4]) != tuple(shape) or page.shaped[0] * page.shaped[4] != 1:
         return None
     _check_codec(path, page)
-    invalid = _segments(page, 1, np.ones(shape, dtype=page.dtype)) == 0
+    first, end = rows if rows is not None else (0, shape[0])
+    invalid = _segments(page, 1, np.ones((end - first, shape[1]), dtype=page.dtype), first) == 0
     if invalid.any():
         notes.append(f"internal mask: {int(invalid.sum())} cells masked as no data")
     return invalid
@@ -381,25 +438,21 @@ def _crs(keys: dict[int, int], notes: list[str]) -> str | None:
 def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "float32",
                   nodata: float | None = None, z_shift: float = 0.0) -> None:
     """Write ``raster`` as a pixel-is-area GeoTIFF, atomically; ``z_shift`` is added to the heights as they
-    are written (a local frame's origin: no shifted copy of the grid)."""
+    are written (a local frame's origin: no shifted copy of the grid). A raster of more than 4096 cells is
+    written compressed (deflate) in tiles of 256 x 256, converted a row of tiles at a time: no copy of the
+    grid in the file's type either."""
     path = os.fspath(path)
     if dtype not in _DTYPES:
         raise SettingsError(f"GeoTIFF sample type must be one of {sorted(_DTYPES)}, got {dtype!r}")
     np_type = _DTYPES[dtype]
     if nodata is None:
         nodata = raster.nodata if raster.nodata is not None else (-32768.0 if dtype == "int16" else -9999.0)
-    if dtype == "int16":
-        shifted = raster.data + z_shift if z_shift else raster.data
-        values = np.where(np.isfinite(shifted), shifted, nodata)
-        out = np.clip(np.rint(values), -32768, 32767).astype(np_type)
-        del values
-    else:                                   # by bands: one grid of the file's type, not two of float64
-        out = np.empty(raster.shape, np_type)
-        band = max(1, (1 << 18) // max(1, raster.shape[1]))
-        for r in range(0, raster.shape[0], band):
-            rows = raster.data[r:r + band]
-            got = rows + z_shift if z_shift else rows
-            out[r:r + band] = np.where(np.isfinite(got), got, nodata)
+
+    def converted(rows: np.ndarray) -> np.ndarray:
+        got = rows + z_shift if z_shift else rows
+        got = np.where(np.isfinite(got), got, nodata)
+        return np.clip(np.rint(got), -32768, 32767).astype(np_type) if dtype == "int16" else got.astype(np_type)
+
     keys = [1, 1, 0, 0]
     entries = [(_KEY_RASTER, _PIXEL_IS_AREA)]
     code = epsg_of(raster.crs)
@@ -419,6 +472,15 @@ def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "fl
         (_TAG_GEOKEYS, "H", len(keys), tuple(keys), True),
         (_TAG_NODATA, "s", 0, repr(float(nodata)) if dtype != "int16" else str(int(nodata)), True),
     ]
+    rows, cols = raster.shape
     with atomic_path(path, ".tif") as tmp:
-        tifffile.imwrite(tmp, out, extratags=extratags, compression="zlib" if out.size > 4096 else None,
-                         metadata=None)
+        if raster.data.size <= 4096:
+            tifffile.imwrite(tmp, converted(raster.data), extratags=extratags, metadata=None)
+        else:
+            def tiles():
+                for r in range(0, rows, _TILE):
+                    band = converted(raster.data[r:r + _TILE])
+                    for c in range(0, cols, _TILE):
+                        yield np.ascontiguousarray(band[:, c:c + _TILE])
+            tifffile.imwrite(tmp, tiles(), shape=(rows, cols), dtype=np_type, tile=(_TILE, _TILE),
+                             compression="zlib", extratags=extratags, metadata=None)

@@ -10,12 +10,12 @@ from .block import Block
 from .errors import InputError, SettingsError
 from .io_asciigrid import read_ascii_grid
 from .io_colmap import is_colmap_model, read_colmap
-from .io_geotiff import read_geotiff
+from .io_geotiff import geotiff_grid, read_geotiff
 from .io_metashape import is_metashape_xml, read_metashape_xml
 from .io_opensfm import find_reconstruction, read_opensfm
 from .io_pointcloud import auto_cell, rasterise_median, read_points
 from .limits import DEFAULT_MAX_CELLS
-from .raster import Raster
+from .raster import Raster, bilinear
 
 DSM_SUFFIXES = (".tif", ".tiff", ".asc", ".ply", ".xyz", ".txt", ".csv")
 
@@ -92,7 +92,8 @@ def load_cameras(path: str | os.PathLike[str], photos: str | os.PathLike[str] | 
 
 
 def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np.ndarray | None = None,
-             max_cells: int = DEFAULT_MAX_CELLS, band: int | None = None) -> Raster:
+             max_cells: int = DEFAULT_MAX_CELLS, band: int | None = None,
+             rows: tuple[int, int] | None = None) -> Raster:
     """A GeoTIFF, ESRI ASCII grid, or point cloud (PLY / XYZ) rasterised by per-cell median.
 
     ``cell`` is the cell size for point clouds (default: from the point density, see
@@ -100,14 +101,16 @@ def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np
     ``max_cells`` cells is refused before it is allocated.
     ``origin`` (x0, y0, z0), when given, is subtracted: the raster comes back in the
     block's local frame. ``band`` (1-based) picks a GeoTIFF band (default 1; the other
-    formats have one). What the reader noticed is in the raster's ``notes``.
+    formats have one). ``rows`` (first, end): only those rows of the north-up raster (of a GeoTIFF only
+    they are decoded). What the reader noticed is in the raster's ``notes``.
     """
     path = os.fspath(path)
     low = path.lower()
     if band not in (None, 1) and not low.endswith((".tif", ".tiff")):
         raise SettingsError(f"band {band!r} is for a GeoTIFF DSM; {os.path.basename(path)} has one band")
     if low.endswith((".tif", ".tiff")):
-        raster = read_geotiff(path, max_cells, band=band)
+        raster = read_geotiff(path, max_cells, band=band, rows=rows)
+        rows = None
     elif low.endswith(".asc"):
         raster = read_ascii_grid(path, max_cells)
     elif low.endswith((".ply", ".xyz", ".txt", ".csv")):
@@ -118,6 +121,11 @@ def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np
         raise InputError(path, "DSM file does not exist")
     else:
         raise InputError(path, f"unknown DSM format (expected one of {', '.join(DSM_SUFFIXES)})")
+    if rows is not None:                    # the other formats: read whole, then the rows asked for
+        r0, r1 = rows
+        if not 0 <= r0 < r1 <= raster.shape[0]:
+            raise SettingsError(f"rows {r0}:{r1} are not within the {raster.shape[0]} rows of {os.path.basename(path)}")
+        raster = replace(raster, data=raster.data[r0:r1], y0=raster.y0 - r0 * raster.dy)
     o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
     # Into the block's frame and tagged with its file: the raster just read is this function's own, so its
     # heights are shifted where they are (no second grid).
@@ -125,3 +133,37 @@ def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np
     if o[2]:
         data -= o[2]
     return replace(raster, data=data, x0=raster.x0 + (-o[0]), y0=raster.y0 + (-o[1]), source=path, copy=False)
+
+
+class DsmFile:
+    """A DSM on disk, in a block's frame, read by windows of rows when sampled: what a step that only samples
+    it needs (the change between iterations), without its whole grid in memory."""
+
+    def __init__(self, path: str | os.PathLike[str], origin: np.ndarray | None = None) -> None:
+        self.path = os.fspath(path)
+        self.origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
+        if self.path.lower().endswith((".tif", ".tiff")):
+            x0, y0, self.dx, self.dy, rows, cols = geotiff_grid(self.path)
+        else:
+            r = load_dsm(self.path)
+            x0, y0, self.dx, self.dy, (rows, cols) = r.x0, r.y0, r.dx, r.dy, r.shape
+        self.x0, self.y0, self.shape = x0 - self.origin[0], y0 - self.origin[1], (rows, cols)
+
+    def rows(self, first: int, end: int) -> Raster:
+        """Rows ``first`` to ``end`` (exclusive) as a raster in the block's frame."""
+        return load_dsm(self.path, origin=self.origin, rows=(first, end))
+
+    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """:meth:`Raster.sample` of the whole DSM, to the bit, at points of a band of rows (``y`` over a narrow
+        range: one window of rows is read)."""
+        (h, w), x, y = self.shape, np.asarray(x, np.float64), np.asarray(y, np.float64)
+        col, row = (x - self.x0) / self.dx - 0.5, (self.y0 - y) / self.dy - 0.5     # as Raster.colrow
+        inside = (x >= self.x0) & (x <= self.x0 + w * self.dx) & (y >= self.y0 - h * self.dy) & (y <= self.y0)
+        fin = row[np.isfinite(row)]
+        if not fin.size:
+            return np.full(x.shape, np.nan)
+        # The rows bilinear sampling reaches, at least two (so edges clamp as on the whole grid); the
+        # rows counted from the window's first are exact (an integer less), so are the weights.
+        first = int(np.clip(np.floor(fin.min()), 0, max(0, h - 2)))
+        end = int(np.clip(np.floor(fin.max()) + 2, first + min(2, h), h))
+        return bilinear(self.rows(first, end).data, col, row - first, inside=inside)

@@ -36,12 +36,12 @@ from .io_colmap import write_colmap
 from .io_geotiff import write_geotiff
 from .io_metashape import write_metashape_xml
 from .limits import DEFAULT_MAX_CELLS, DEFAULT_MAX_PIXELS
-from .loaders import load_dsm
+from .loaders import DsmFile, load_dsm
 from .memory import release
 from .outputs import check_output
 from .photowarp import warp_block
 from .progress import CancelCheck, Progress, check_cancel
-from .raster import Raster, extended
+from .raster import Raster, extended, nan_percentiles
 from .raycast import RaycastGrid
 from .resume import check_or_record, fingerprint
 from .runfolder import RunFolder
@@ -323,7 +323,7 @@ def _provisional(run: _Run, provisional_dsm: Raster | None) -> None:
     run.finish_iteration(0, st0)
     prev = run.dsm(0)
     if z_range is None:
-        z_range = tuple(st0["z_range"]) if st0.get("z_range") else _percentiles(prev, (1, 99))
+        z_range = tuple(st0["z_range"]) if st0.get("z_range") else nan_percentiles(prev.data, (1, 99))
     run.z_range = z_range
     cell = run.settings.cell
     run.grid = GridGeometry.of(prev) if cell is None or abs(prev.cell - cell) < 1e-9 else None
@@ -359,9 +359,8 @@ def _iteration(run: _Run, k: int, resume_with: Raster | None) -> IterationStats 
     if not new.valid.any():
         return f"iteration {k}'s DSM came out empty (no cell matched); nothing of it was kept"
     _save_dsm(new, run.block, f.dsm(k))
-    prev = run.dsm(k - 1)
-    st.change = surface_change(new, prev, _level(run, new))
-    del prev
+    # The last DSM read by windows as the change needs them: one grid in memory here, not two.
+    st.change = surface_change(new, DsmFile(f.dsm(k - 1), run.block.origin), _level(run, new))
     st.valid_share = float(new.valid.mean())
     st.seconds = round(time.perf_counter() - t0, 2)
     write_json(f.stats(k), st.to_dict())
@@ -433,48 +432,9 @@ def _relaxed(new: Raster, prev: Raster, water_level: float | np.ndarray, omega: 
     return new.with_data(data)
 
 
-def _percentiles(raster: Raster, q: tuple[float, float], bins: int = 1 << 16) -> tuple[float, float]:
-    """Percentiles of the valid cells, as ``np.nanpercentile`` (linear) gives them, without a copy of the grid.
-
-    A histogram of the heights by bands of rows finds the bin of each order statistic needed; a second
-    pass takes the few heights of those bins and sorts them."""
-    data = raster.data
-    flat = data.reshape(-1)
-    lo, hi = float(np.fmin.reduce(flat)), float(np.fmax.reduce(flat))
-    if not lo < hi:                                     # one height (or none)
-        return lo, lo
-    band = max(1, (1 << 20) // max(1, data.shape[1]))
-    counts = np.zeros(bins, np.int64)
-    edges = np.linspace(lo, hi, bins + 1)              # np.histogram's edges for these bins and range
-    for r in range(0, data.shape[0], band):
-        v = data[r:r + band]
-        counts += np.histogram(v[np.isfinite(v)], bins=bins, range=(lo, hi))[0]
-    n = int(counts.sum())
-    cum = np.cumsum(counts)
-    out = []
-    for p in q:
-        qq = p / 100.0
-        pos = n * qq + (1.0 + qq * (1.0 - 1.0 - 1.0)) - 1.0      # numpy's virtual index (linear method)
-        ranks = (int(np.floor(pos)), int(np.ceil(pos)))
-        found = []
-        for k in ranks:
-            b = int(np.searchsorted(cum, k, side="right"))     # the bin holding the k-th height (0-based)
-            below = int(cum[b - 1]) if b else 0
-            # np.histogram's bins are half-open but the last, which holds its upper edge.
-            a_, b_ = edges[b], edges[b + 1]
-            vals = [data[r:r + band][(data[r:r + band] >= a_) & ((data[r:r + band] < b_) | (b == bins - 1)
-                                                                 & (data[r:r + band] <= b_))]
-                    for r in range(0, data.shape[0], band)]
-            found.append(float(np.sort(np.concatenate(vals))[k - below]))
-        t = pos - ranks[0]
-        a_, b_ = found
-        out.append(b_ - (b_ - a_) * (1.0 - t) if t >= 0.5 else a_ + (b_ - a_) * t)   # numpy's lerp
-    return out[0], out[1]
-
-
 def _widen(z_range: tuple[float, float], prev: Raster) -> tuple[float, float]:
     """The matcher's search heights for the next iteration: last DSM's range, deepened."""
-    lo, hi = _percentiles(prev, (0.5, 99.5))
+    lo, hi = nan_percentiles(prev.data, (0.5, 99.5))
     lo, hi = min(lo, z_range[0]), max(hi, z_range[1])
     return lo - 0.3 * (hi - lo) - 0.5, hi + 0.5
 

@@ -102,7 +102,7 @@ class Raster:
 
     def digest(self) -> str:
         """A digest of the values and the georeference: what a resumed step compares."""
-        h = hashlib.sha256(np.ascontiguousarray(self.data, dtype=np.float64).tobytes())
+        h = hashlib.sha256(memoryview(np.ascontiguousarray(self.data, dtype=np.float64)).cast("B"))   # no copy
         h.update(np.array([self.x0, self.y0, self.dx, self.dy], dtype=np.float64).tobytes())
         return h.hexdigest()[:32]
 
@@ -226,27 +226,38 @@ def _grow_rings(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int 
     if not np.isfinite(data).any():
         return
     h, w = data.shape
-    dist = cv2.distanceTransform(todo.astype(np.uint8), cv2.DIST_C, 3).ravel()
-    cells = np.flatnonzero(todo.ravel() if rounds is None else todo.ravel() & (dist <= rounds))
+    dist = cv2.distanceTransform(todo.view(np.uint8), cv2.DIST_C, 3).ravel()
+    # The cells to fill (distance 1 up to ``rounds``; the valid ones are at 0), a slice of the grid at a
+    # time: no grid-sized masks beside the distances.
+    top = np.inf if rounds is None else float(rounds)
+    step = 1 << 20
+    cells = np.concatenate([np.flatnonzero((dist[a:a + step] >= 1) & (dist[a:a + step] <= top)) + a
+                            for a in range(0, dist.size, step)])
     if not cells.size:
         return
-    cells = cells[np.argsort(dist[cells], kind="stable")]
     ring = dist[cells]
+    del dist
+    order = np.argsort(ring, kind="stable")
+    cells, ring = cells[order], ring[order]
     cuts = np.flatnonzero(np.r_[True, ring[1:] != ring[:-1], True])
-    del dist, ring
+    del order, ring
     # The cells themselves, not a padded copy of the grid: neighbours off the grid are taken as nodata.
     work = data if data.flags.c_contiguous else np.ascontiguousarray(data)
     flat = work.reshape(-1)
     dr = np.array([d[0] for d in _NEIGHBOURS])
     dc = np.array([d[1] for d in _NEIGHBOURS])
     for a, b in zip(cuts[:-1], cuts[1:]):
-        at = cells[a:b]
-        r, c = at // w, at % w
-        rr, cc = r[:, None] + dr[None, :], c[:, None] + dc[None, :]
-        inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-        near = np.where(inside, flat[np.where(inside, rr * w + cc, 0)], np.nan)
-        ok = np.isfinite(near)
-        flat[at] = np.where(ok, near, 0.0).sum(axis=1) / ok.sum(axis=1)
+        # A ring's values from the rings before it only (all computed, then written), by chunks of cells.
+        vals = np.empty(b - a)
+        for c0 in range(a, b, 1 << 16):
+            at = cells[c0:min(b, c0 + (1 << 16))]
+            r, c = at // w, at % w
+            rr, cc = r[:, None] + dr[None, :], c[:, None] + dc[None, :]
+            inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+            near = np.where(inside, flat[np.where(inside, rr * w + cc, 0)], np.nan)
+            ok = np.isfinite(near)
+            vals[c0 - a:c0 - a + len(at)] = np.where(ok, near, 0.0).sum(axis=1) / ok.sum(axis=1)
+        flat[cells[a:b]] = vals
     if work is not data:
         data[...] = work
 
@@ -262,3 +273,42 @@ def extended(raster: Raster, cells: int, in_place: bool = False) -> Raster:
     data = raster.data if in_place else raster.data.copy()
     grow_into(data, ~np.isfinite(data), rounds=cells)
     return raster.with_data(data, copy=False)
+
+
+def nan_percentiles(data: NDArray[np.float64], q: tuple[float, float], bins: int = 1 << 16) -> tuple[float, float]:
+    """Two percentiles of the finite values of a 2-D grid, as ``np.nanpercentile`` (linear) gives them (to about
+    1e-13), without a copy of the grid.
+
+    A histogram of the heights by bands of rows finds the bin of each order statistic needed; a second
+    pass takes the few heights of those bins and sorts them."""
+    flat = data.reshape(-1)
+    lo, hi = float(np.fmin.reduce(flat)), float(np.fmax.reduce(flat))
+    if not lo < hi:                                     # one height (or none)
+        return lo, lo
+    band = max(1, (1 << 20) // max(1, data.shape[1]))
+    counts = np.zeros(bins, np.int64)
+    edges = np.linspace(lo, hi, bins + 1)              # np.histogram's edges for these bins and range
+    for r in range(0, data.shape[0], band):
+        v = data[r:r + band]
+        counts += np.histogram(v[np.isfinite(v)], bins=bins, range=(lo, hi))[0]
+    n = int(counts.sum())
+    cum = np.cumsum(counts)
+    out = []
+    for p in q:
+        qq = p / 100.0
+        pos = n * qq + (1.0 + qq * (1.0 - 1.0 - 1.0)) - 1.0      # numpy's virtual index (linear method)
+        ranks = (int(np.floor(pos)), int(np.ceil(pos)))
+        found = []
+        for k in ranks:
+            b = int(np.searchsorted(cum, k, side="right"))     # the bin holding the k-th height (0-based)
+            below = int(cum[b - 1]) if b else 0
+            # np.histogram's bins are half-open but the last, which holds its upper edge.
+            a_, b_ = edges[b], edges[b + 1]
+            vals = [data[r:r + band][(data[r:r + band] >= a_) & ((data[r:r + band] < b_) | (b == bins - 1)
+                                                                 & (data[r:r + band] <= b_))]
+                    for r in range(0, data.shape[0], band)]
+            found.append(float(np.sort(np.concatenate(vals))[k - below]))
+        t = pos - ranks[0]
+        a_, b_ = found
+        out.append(b_ - (b_ - a_) * (1.0 - t) if t >= 0.5 else a_ + (b_ - a_) * t)   # numpy's lerp
+    return out[0], out[1]

@@ -62,7 +62,7 @@ def test_raster_copies_what_it_is_given_unless_told_it_is_its_own():
 
 
 def test_percentiles_without_a_copy_equal_nanpercentile():
-    from bathywarp.core.pipeline import _percentiles
+    from bathywarp.core.raster import nan_percentiles
 
     for seed in range(40):
         rng = np.random.default_rng(seed)
@@ -73,10 +73,10 @@ def test_percentiles_without_a_copy_equal_nanpercentile():
         if not np.isfinite(z).any():
             continue
         for q in ((0.5, 99.5), (1, 99), (0, 100)):
-            got = _percentiles(Raster(z, 0.0, 0.0, 1.0, 1.0), q)
+            got = nan_percentiles(z, q)
             assert np.allclose(got, np.nanpercentile(z, q), rtol=0, atol=1e-12), (seed, q)
     flat = np.full((5, 5), 2.5)
-    assert _percentiles(Raster(flat, 0.0, 0.0, 1.0, 1.0), (1, 99)) == (2.5, 2.5)
+    assert nan_percentiles(flat, (1, 99)) == (2.5, 2.5)
 
 
 def test_raycast_tile_bounds_by_bands_equal_the_whole_grid():
