@@ -317,8 +317,7 @@ def _provisional(run: _Run, provisional_dsm: Raster | None) -> None:
         write_json(f.stats(0), {"iteration": 0, **source, "valid_share": float(dsm0.valid.mean()),
                                 "seconds": round(time.perf_counter() - t0, 2),
                                 "z_range": list(z_range) if z_range else None})
-        del dsm0
-        res = None
+        dsm0 = res = None           # let go of the grid: every step reads it back from disk
     st0 = read_json(f.stats(0))
     run.finish_iteration(0, st0)
     prev = run.dsm(0)
