@@ -142,12 +142,14 @@ class DsmFile:
     def __init__(self, path: str | os.PathLike[str], origin: np.ndarray | None = None) -> None:
         self.path = os.fspath(path)
         self.origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
-        if self.path.lower().endswith((".tif", ".tiff")):
+        #: The other formats cannot be read by rows: read whole, once.
+        self.whole = None if self.path.lower().endswith((".tif", ".tiff")) else load_dsm(self.path, origin=self.origin)
+        if self.whole is None:
             x0, y0, self.dx, self.dy, rows, cols = geotiff_grid(self.path)
+            self.x0, self.y0, self.shape = x0 + (-self.origin[0]), y0 + (-self.origin[1]), (rows, cols)
         else:
-            r = load_dsm(self.path)
-            x0, y0, self.dx, self.dy, (rows, cols) = r.x0, r.y0, r.dx, r.dy, r.shape
-        self.x0, self.y0, self.shape = x0 - self.origin[0], y0 - self.origin[1], (rows, cols)
+            w = self.whole
+            self.x0, self.y0, self.dx, self.dy, self.shape = w.x0, w.y0, w.dx, w.dy, w.shape
 
     def rows(self, first: int, end: int) -> Raster:
         """Rows ``first`` to ``end`` (exclusive) as a raster in the block's frame."""
@@ -156,6 +158,8 @@ class DsmFile:
     def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """:meth:`Raster.sample` of the whole DSM, to the bit, at points of a band of rows (``y`` over a narrow
         range: one window of rows is read)."""
+        if self.whole is not None:
+            return self.whole.sample(x, y)
         (h, w), x, y = self.shape, np.asarray(x, np.float64), np.asarray(y, np.float64)
         col, row = (x - self.x0) / self.dx - 0.5, (self.y0 - y) / self.dy - 0.5     # as Raster.colrow
         inside = (x >= self.x0) & (x <= self.x0 + w * self.dx) & (y >= self.y0 - h * self.dy) & (y <= self.y0)

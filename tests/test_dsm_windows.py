@@ -104,3 +104,18 @@ def test_dsm_file_samples_as_the_whole_raster_to_the_bit(tmp_path):
             assert np.array_equal(f.sample(gx, gy), whole.sample(gx, gy), equal_nan=True), (dx, r)
     new = whole.with_data(whole.data - 0.3 * np.isfinite(whole.data))
     assert surface_change(new, f, 0.5) == surface_change(new, whole, 0.5)
+
+
+def test_dsm_file_of_another_format_samples_as_its_raster(tmp_path):
+    from bathywarp.core.io_asciigrid import write_ascii_grid
+
+    rng = np.random.default_rng(5)
+    z = rng.normal(0, 1, (40, 30))
+    z[rng.random(z.shape) < 0.1] = np.nan
+    path = str(tmp_path / "dsm.asc")
+    write_ascii_grid(Raster(z, 10.0, 50.0, 0.5, 0.5), path)
+    origin = np.array([1.0, 2.0, 0.25])
+    whole, f = load_dsm(path, origin=origin), DsmFile(path, origin)
+    assert (f.x0, f.y0, f.shape) == (whole.x0, whole.y0, whole.shape)
+    gx, gy = np.meshgrid(whole.x_centres() + 0.1, whole.y_centres()[5:9] - 0.05)
+    assert np.array_equal(f.sample(gx, gy), whole.sample(gx, gy), equal_nan=True)
