@@ -117,3 +117,42 @@ def test_compare_verb_tables_every_method(wet, survey, tmp_path, run_cli):
     assert rows["snell warp"]["ref_rmse"] < 0.5 * rows["uncorrected"]["ref_rmse"]
     assert rows["direct refracted matching"]["ref_rmse"] < 0.5 * rows["uncorrected"]["ref_rmse"]
     assert (tmp_path / "cmp" / "compare.html").stat().st_size > 1000
+
+
+def test_the_loop_holds_no_dsm_while_matching_and_one_while_warping(wet, survey, tmp_path, monkeypatch):
+    """Memory at scale: the last DSM is read from disk where a step needs it, not held across the steps
+    (a survey's DSM is hundreds of MB a copy). Counted as the distinct grid-sized arrays the live rasters
+    hold, besides those held before the run (the fixtures' truth)."""
+    import gc
+
+    from bathywarp.core import pipeline
+    from bathywarp.core.raster import Raster
+
+    seen: dict[str, list[int]] = {"matching": [], "warp": []}
+    cells: list[int] = []
+
+    def arrays() -> set[int]:
+        gc.collect()
+        return {o.data.__array_interface__["data"][0] for o in gc.get_objects()
+                if isinstance(o, Raster) and o.data.size >= cells[0] // 2}
+
+    real_build, real_warp = pipeline.build_dsm, pipeline.warp_block
+
+    def build(*a, grid=None, **k):
+        if grid is not None:                        # iterations 1, 2: on iteration 0's grid
+            seen["matching"].append(len(arrays() - before))
+        return real_build(*a, grid=grid, **k)
+
+    def warp(block, dsm, *a, **k):
+        seen["warp"].append(len(arrays() - before))
+        return real_warp(block, dsm, *a, **k)
+
+    cells.append(survey[1].data.size)               # about the DSM's grid (the same ground, the same cell)
+    before = arrays()
+    monkeypatch.setattr(pipeline, "build_dsm", build)
+    monkeypatch.setattr(pipeline, "warp_block", warp)
+    rep = run_correction(wet, str(tmp_path / "run"), CorrectionSettings(0.0, N, "snell", iterations=2, tolerance=0.0,
+                                                                        z_range=Z_RANGE))
+    assert rep["status"] == "finished" and len(rep["iterations"]) == 3
+    assert seen["matching"] == [0, 0], seen                 # nothing grid-sized while the photos are matched
+    assert seen["warp"] == [1, 1], seen                     # the warp's own DSM (filled in place), no copy
