@@ -13,7 +13,9 @@ the simulator's beach, 80 % / 60 % overlap, grey PNG) at a reduced size, 1000 x 
   the ground's height range (``dsm.estimate_z_range``: SIFT on a few pairs), pair selection (``dsm.select_pairs``), rectification (``dsm.rectify``), matching
   (``dsm.match_pair``: SGM and its checks), triangulation (``dsm.triangulate_disparity``), fusion
   (``fusion.CellSpill`` and ``dsm.clean_and_fill``), photo I/O (every ``cv2.imread/imwrite/imdecode/imencode``). Peak memory is
-  the child's ``ru_maxrss``.
+  the child's ``ru_maxrss``; per stage, the highest resident size a thread sampling ``/proc/self/statm``
+  every 20 ms saw while the stage ran (Linux; the top three stages through ``pipeline._provisional``,
+  ``_warp_iteration`` and ``_matched``).
 - **floor**: what any such loop must do, measured on the same photos in the same run: decode +
   identity ``cv2.remap`` + encode of every photo (once per warp pass), and bare
   ``cv2.StereoSGBM`` on the pairs the matcher chooses (``core.matcher.select_pairs``), rectified as
@@ -79,31 +81,61 @@ def child_correct(block: str, run: str, iterations: int, threads: int) -> dict:
     from bathywarp.core import dsm
 
     acc: dict[str, float] = {k: 0.0 for k in STAGES}
+    active: dict[str, int] = {}
+    peak: dict[str, float] = {}
     lock = threading.Lock()
 
-    def timed(fn, key):
+    def timed(fn, key, add_time=True):
         def wrapper(*a, **k):
             t = time.perf_counter()
+            with lock:
+                active[key] = active.get(key, 0) + 1
             try:
                 return fn(*a, **k)
             finally:
                 with lock:
-                    acc[key] += time.perf_counter() - t
+                    active[key] -= 1
+                    if add_time:
+                        acc[key] += time.perf_counter() - t
         return wrapper
 
-    from bathywarp.core import fusion
+    def sample_memory(stop: threading.Event) -> None:
+        page = os.sysconf("SC_PAGE_SIZE") / 2**20
+        while not stop.wait(0.02):
+            try:
+                with open("/proc/self/statm") as fh:
+                    rss = int(fh.read().split()[1]) * page
+            except OSError:                 # not Linux: no per-stage figures
+                return
+            with lock:
+                for key, n in active.items():
+                    if n:
+                        peak[key] = max(peak.get(key, 0.0), rss)
+
+    from bathywarp.core import fusion, pipeline
+
+    for name, key in (("_provisional", "provisional_dsm"), ("_warp_iteration", "warp"), ("_matched", "dsm_k")):
+        setattr(pipeline, name, timed(getattr(pipeline, name), key, add_time=False))
 
     for name, key in (("estimate_z_range", "z_range"), ("select_pairs", "pair_selection"), ("rectify", "rectification"),
                       ("match_pair", "matching"), ("triangulate_disparity", "triangulation"),
                       ("clean_and_fill", "fusion")):
         setattr(dsm, name, timed(getattr(dsm, name), key))
+    pipeline.estimate_z_range = dsm.estimate_z_range      # the loop calls it under its own name too
     for name in ("add", "medians"):          # the spilled fusion (core/fusion.py) is fusion too
         setattr(fusion.CellSpill, name, timed(getattr(fusion.CellSpill, name), "fusion"))
     for name in ("imread", "imwrite", "imdecode", "imencode"):
         setattr(cv2, name, timed(getattr(cv2, name), "photo_io"))
-    code = main(["correct", "--images", os.path.join(block, "photos"), "--cameras", os.path.join(block, "colmap"),
-                 "--water-level", "0", "--ior", "1.34", "--mode", "snell", "--iterations", str(iterations),
-                 "--threads", str(threads), "--out", run, "--json"])
+    stop = threading.Event()
+    sampler = threading.Thread(target=sample_memory, args=(stop,), daemon=True)
+    sampler.start()
+    try:
+        code = main(["correct", "--images", os.path.join(block, "photos"), "--cameras", os.path.join(block, "colmap"),
+                     "--water-level", "0", "--ior", "1.34", "--mode", "snell", "--iterations", str(iterations),
+                     "--threads", str(threads), "--out", run, "--json"])
+    finally:
+        stop.set()
+        sampler.join()
     if code != 0:
         raise SystemExit(f"correct exited {code}")
     report = json.load(open(os.path.join(run, "report.json")))
@@ -119,6 +151,7 @@ def child_correct(block: str, run: str, iterations: int, threads: int) -> dict:
             out["dsm_k"] += st["dsm_seconds"] or 0.0
             passes += 1
     out["total"] = report["seconds"]
+    out["peak_mb"] = peak
     out["warp_passes"], out["dsm_passes"] = passes, passes + 1
     return out
 
@@ -249,12 +282,16 @@ def main() -> None:
         print(f"\n{n} photos ({flo['pairs']} pairs, matching scale {flo['scale']:.3f}): generated in "
               f"{gen['seconds']:.1f} s ({gen['seconds'] / n / (fmt[0] * fmt[1] / 1e6):.2f} s/MP per photo, "
               f"{a.gen_threads} threads)", flush=True)
-        print(f"  {'stage':<26}{'seconds':>9}{'share':>8}")
+        pk = cor.get("peak_mb", {})
+
+        def mb(k: str) -> str:
+            return f"{pk[k]:>9.0f}" if k in pk else f"{'-':>9}"
+        print(f"  {'stage':<26}{'seconds':>9}{'share':>8}{'peak MB':>9}")
         for k in ("provisional_dsm", "warp", "dsm_k"):
-            print(f"  {k:<26}{cor[k]:>9.1f}{100 * cor[k] / cor['total']:>7.1f}%")
+            print(f"  {k:<26}{cor[k]:>9.1f}{100 * cor[k] / cor['total']:>7.1f}%{mb(k)}")
         print("  of which (all passes, thread-seconds):")
         for k in STAGES[3:]:
-            print(f"    {k:<24}{cor[k]:>9.1f}{100 * cor[k] / cor['total']:>7.1f}%")
+            print(f"    {k:<24}{cor[k]:>9.1f}{100 * cor[k] / cor['total']:>7.1f}%{mb(k)}")
         print(f"  {'total':<26}{cor['total']:>9.1f}   peak memory {cor['max_rss_mb']:.0f} MB")
         print(f"  floor: {cor['dsm_passes']} x SGBM {flo['sgbm']:.1f} s + {cor['warp_passes']} x "
               f"decode/remap/encode {flo['io']:.1f} s = {floor:.1f} s (peak {flo['max_rss_mb']:.0f} MB); "
@@ -284,8 +321,9 @@ def main() -> None:
         c = rows[ns[-1]]["correct"]
         floor300 = c["dsm_passes"] * (a_s + b_s * pairs300) + c["warp_passes"] * (a_i + b_i * 300)
         a_m, b_m = _fit(ns, [rows[n]["correct"]["max_rss_mb"] for n in ns])
+        mem300 = f"{a_m + b_m * 300:>9.0f}" if len(ns) > 1 else f"{'-':>9}"   # (one block: no growth to fit)
         print(f"  {300:>6}{pairs300:>7}{est['total']:>9.1f}{floor300:>9.1f}{est['total'] / floor300:>7.2f}"
-              f"{est['total'] / 300:>11.2f}{a_m + b_m * 300:>9.0f}   <- extrapolated (a + b*n through "
+              f"{est['total'] / 300:>11.2f}{mem300}   <- extrapolated (a + b*n through "
               f"{', '.join(map(str, ns))} photos; per-pair stages on the 300-photo block's {pairs300} pairs)")
         print("  300 extrapolated per stage: " + ", ".join(f"{k} {est[k]:.0f} s" for k in STAGES))
     if len(ns) >= 2:

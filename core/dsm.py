@@ -32,7 +32,7 @@ from .matcher import (MatchSettings, Pair, match_pair, rectify, rectifying_rotat
                       select_pairs, triangulate_disparity)
 from .photos import check_photo_size, read_gray, read_photo, to_gray8
 from .progress import CancelCheck, Progress, check_cancel
-from .raster import Raster, grow_into
+from .raster import Raster, grow_into, nan_range
 from .stats import DsmStats
 from .surface import Surface, WaterSurface
 from .threads import budget, cpu_count, share_of
@@ -185,9 +185,7 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     halo = max(CLEAN_HALO, min_island_cells + 32, max_hole_cells + 32)
     if data.size <= max_region:
         tile = max(data.shape) + 1              # one region (the step below rounds down to even)
-    flat = data.reshape(-1)                     # (no copy of the grid: NaN-skipping reductions)
-    lo, hi = (np.fmin.reduce(flat), np.fmax.reduce(flat)) if flat.size else (np.nan, np.nan)
-    del flat
+    lo, hi = nan_range(data)
     base = float(np.round(0.5 * (lo + hi))) if np.isfinite(lo) else 0.0
     h, w = data.shape
     out = data if in_place else np.empty_like(data)

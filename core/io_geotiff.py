@@ -116,12 +116,8 @@ def geotiff_grid(path: str | os.PathLike[str]) -> tuple[float, float, float, flo
         raise
     except Exception as exc:  # tifffile raises many types on damaged files
         raise InputError(path, f"not a readable TIFF (truncated or damaged: {exc})") from None
-    x0, a, _b, y0, _d, e = gt
-    if a < 0:
-        x0, a = x0 + cols * a, -a
-    if e > 0:
-        y0, e = y0 + rows * e, -e
-    return float(x0), float(y0), float(a), float(-e), rows, cols
+    x0, y0, dx, dy, _, _ = _north_up_frame(gt, rows, cols)
+    return float(x0), float(y0), float(dx), float(dy), rows, cols
 
 
 def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELLS,
@@ -271,17 +267,28 @@ def _geotransform(path: str, tags: dict, keys: dict[int, int], shape: tuple[int,
     return tuple(float(v) for v in gt)
 
 
+def _north_up_frame(gt: tuple[float, ...], rows: int, cols: int):
+    """(x0, y0, dx, dy) of the raster ``gt`` georeferences, made north-up, and whether its columns
+    (mirrored) and its rows (south-up) are to be flipped."""
+    x0, a, _b, y0, _d, e = gt
+    mirrored, south_up = a < 0, e > 0
+    if mirrored:
+        x0, a = x0 + cols * a, -a
+    if south_up:
+        y0, e = y0 + rows * e, -e
+    return x0, y0, a, -e, mirrored, south_up
+
+
 def _north_up(values: np.ndarray, gt: tuple[float, ...], notes: list[str]):
     """``values`` and (x0, y0, dx, dy) north-up: south-up rows and mirrored columns flipped."""
-    x0, a, _b, y0, _d, e = gt
-    rows, cols = values.shape
-    if a < 0:
-        values, x0, a = values[:, ::-1], x0 + cols * a, -a
+    x0, y0, dx, dy, mirrored, south_up = _north_up_frame(gt, *values.shape)
+    if mirrored:
+        values = values[:, ::-1]
         notes.append("east-west mirrored raster (columns run west): flipped")
-    if e > 0:
-        values, y0, e = values[::-1], y0 + rows * e, -e
+    if south_up:
+        values = values[::-1]
         notes.append("south-up raster (rows run north): flipped to north-up")
-    return values, x0, y0, a, -e
+    return values, x0, y0, dx, dy
 
 
 def _check_codec(path: str, page: tifffile.TiffPage) -> None:

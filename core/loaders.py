@@ -137,7 +137,10 @@ def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np
 
 class DsmFile:
     """A DSM on disk, in a block's frame, read by windows of rows when sampled: what a step that only samples
-    it needs (the change between iterations), without its whole grid in memory."""
+    it needs (the change between iterations), without its whole grid in memory. A window of at least
+    :attr:`WINDOW_CELLS` cells is read and kept, so bands of rows sampled in order read the file once."""
+
+    WINDOW_CELLS = 1 << 22
 
     def __init__(self, path: str | os.PathLike[str], origin: np.ndarray | None = None) -> None:
         self.path = os.fspath(path)
@@ -150,10 +153,16 @@ class DsmFile:
         else:
             w = self.whole
             self.x0, self.y0, self.dx, self.dy, self.shape = w.x0, w.y0, w.dx, w.dy, w.shape
+        self._window: tuple[int, np.ndarray] | None = None      # (first row, heights) last read
 
-    def rows(self, first: int, end: int) -> Raster:
-        """Rows ``first`` to ``end`` (exclusive) as a raster in the block's frame."""
-        return load_dsm(self.path, origin=self.origin, rows=(first, end))
+    def rows(self, first: int, end: int) -> np.ndarray:
+        """The heights of rows ``first`` to ``end`` (exclusive), in the block's frame."""
+        if self._window is None or not (self._window[0] <= first and end <= self._window[0] + len(self._window[1])):
+            h, w = self.shape
+            stop = min(h, max(end, first + self.WINDOW_CELLS // max(1, w)))
+            self._window = (first, load_dsm(self.path, origin=self.origin, rows=(first, stop)).data)
+        a, data = self._window
+        return data[first - a:end - a]
 
     def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """:meth:`Raster.sample` of the whole DSM, to the bit, at points of a band of rows (``y`` over a narrow
@@ -170,4 +179,4 @@ class DsmFile:
         # rows counted from the window's first are exact (an integer less), so are the weights.
         first = int(np.clip(np.floor(fin.min()), 0, max(0, h - 2)))
         end = int(np.clip(np.floor(fin.max()) + 2, first + min(2, h), h))
-        return bilinear(self.rows(first, end).data, col, row - first, inside=inside)
+        return bilinear(np.ascontiguousarray(self.rows(first, end)), col, row - first, inside=inside)

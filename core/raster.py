@@ -275,40 +275,42 @@ def extended(raster: Raster, cells: int, in_place: bool = False) -> Raster:
     return raster.with_data(data, copy=False)
 
 
+def nan_range(data: NDArray[np.float64]) -> tuple[float, float]:
+    """(lowest, highest) finite value of an array (NaN, NaN when none), without a copy of it."""
+    flat = data.reshape(-1)
+    if not flat.size:
+        return np.nan, np.nan
+    return float(np.fmin.reduce(flat)), float(np.fmax.reduce(flat))
+
+
 def nan_percentiles(data: NDArray[np.float64], q: tuple[float, float], bins: int = 1 << 16) -> tuple[float, float]:
     """Two percentiles of the finite values of a 2-D grid, as ``np.nanpercentile`` (linear) gives them (to about
     1e-13), without a copy of the grid.
 
-    A histogram of the heights by bands of rows finds the bin of each order statistic needed; a second
-    pass takes the few heights of those bins and sorts them."""
-    flat = data.reshape(-1)
-    lo, hi = float(np.fmin.reduce(flat)), float(np.fmax.reduce(flat))
+    A histogram of the heights by bands of rows finds the bin of each order statistic needed; one second
+    pass takes the few heights of those bins, which are sorted."""
+    lo, hi = nan_range(data)
     if not lo < hi:                                     # one height (or none)
         return lo, lo
     band = max(1, (1 << 20) // max(1, data.shape[1]))
     counts = np.zeros(bins, np.int64)
-    edges = np.linspace(lo, hi, bins + 1)              # np.histogram's edges for these bins and range
     for r in range(0, data.shape[0], band):
         v = data[r:r + band]
         counts += np.histogram(v[np.isfinite(v)], bins=bins, range=(lo, hi))[0]
-    n = int(counts.sum())
     cum = np.cumsum(counts)
+    pos = [(int(cum[-1]) - 1) * p / 100.0 for p in q]
+    ranks = sorted({k for x in pos for k in (int(np.floor(x)), int(np.ceil(x)))})
+    wanted = {k: int(np.searchsorted(cum, k, side="right")) for k in ranks}      # the bin of each rank (0-based)
+    # The heights of those bins (np.histogram's bins are half-open but the last, which holds its upper edge).
+    edges = np.linspace(lo, hi, bins + 1)
+    first, last = edges[min(wanted.values())], edges[max(wanted.values()) + 1]
+    near = np.sort(np.concatenate([v[(v >= first) & (v <= last)] for v in
+                                   (data[r:r + band] for r in range(0, data.shape[0], band))]))
+    start = int(cum[min(wanted.values()) - 1]) if min(wanted.values()) else 0     # heights below ``first``
+    # (heights equal to ``last`` that belong to the next bin sort after every wanted rank: harmless)
+    value = {k: float(near[k - start]) for k in ranks}
     out = []
-    for p in q:
-        qq = p / 100.0
-        pos = n * qq + (1.0 + qq * (1.0 - 1.0 - 1.0)) - 1.0      # numpy's virtual index (linear method)
-        ranks = (int(np.floor(pos)), int(np.ceil(pos)))
-        found = []
-        for k in ranks:
-            b = int(np.searchsorted(cum, k, side="right"))     # the bin holding the k-th height (0-based)
-            below = int(cum[b - 1]) if b else 0
-            # np.histogram's bins are half-open but the last, which holds its upper edge.
-            a_, b_ = edges[b], edges[b + 1]
-            vals = [data[r:r + band][(data[r:r + band] >= a_) & ((data[r:r + band] < b_) | (b == bins - 1)
-                                                                 & (data[r:r + band] <= b_))]
-                    for r in range(0, data.shape[0], band)]
-            found.append(float(np.sort(np.concatenate(vals))[k - below]))
-        t = pos - ranks[0]
-        a_, b_ = found
-        out.append(b_ - (b_ - a_) * (1.0 - t) if t >= 0.5 else a_ + (b_ - a_) * t)   # numpy's lerp
+    for x in pos:
+        a, b = value[int(np.floor(x))], value[int(np.ceil(x))]
+        out.append(a + (b - a) * (x - np.floor(x)))
     return out[0], out[1]

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import SettingsError
-from .raster import Raster, bilinear
+from .raster import Raster, bilinear, nan_range
 from .threads import inner_threads
 
 HIT, MISS, LEFT_GRID, NODATA = 0, 1, 2, 3
@@ -87,9 +87,7 @@ class RaycastGrid:
     def __init__(self, raster: Raster) -> None:
         self.raster = raster
         data = raster.data
-        flat = data.reshape(-1)
-        self.zmin = float(np.fmin.reduce(flat))             # (NaN-skipping: no copy of the grid)
-        self.zmax = float(np.fmax.reduce(flat))
+        self.zmin, self.zmax = nan_range(data)
         if not np.isfinite(self.zmin):
             raise SettingsError("the DSM has no valid cell to cast rays onto")
         #: Lowest surface value of each finest tile (a ray below it is under the surface there), and the
