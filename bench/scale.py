@@ -11,8 +11,8 @@ the simulator's beach, 80 % / 60 % overlap, grey PNG) at a reduced size, 1000 x 
   ``warp_seconds``, ``dsm_seconds``; ``report.json`` ``seconds``: the total) and, finer, from
   timing wrappers this script puts round core functions in the child (the core is not edited):
   the ground's height range (``dsm.estimate_z_range``: SIFT on a few pairs), pair selection (``dsm.select_pairs``), rectification (``dsm.rectify``), matching
-  (``dsm.match_pair``: SGM and its checks), triangulation (``dsm.triangulate_disparity``), fusion
-  (``fusion.CellSpill`` and ``dsm.clean_and_fill``), photo I/O (every ``cv2.imread/imwrite/imdecode/imencode``). Peak memory is
+  (``dsm.match_pair``: SGM and its checks), triangulation (``matcher._pixel_points``, by chunks), fusion
+  (each pair's cell medians, ``fusion.CellSpill`` and ``dsm.clean_and_fill``), photo I/O (every ``cv2.imread/imwrite/imdecode/imencode``). Peak memory is
   the child's ``ru_maxrss``; per stage, the highest resident size a thread sampling ``/proc/self/statm``
   every 20 ms saw while the stage ran (Linux; the top three stages through ``pipeline._provisional``,
   ``_warp_iteration`` and ``_matched``).
@@ -112,17 +112,18 @@ def child_correct(block: str, run: str, iterations: int, threads: int) -> dict:
                     if n:
                         peak[key] = max(peak.get(key, 0.0), rss)
 
-    from bathywarp.core import fusion, pipeline
+    from bathywarp.core import fusion, matcher, pipeline
 
     for name, key in (("_provisional", "provisional_dsm"), ("_warp_iteration", "warp"), ("_matched", "dsm_k")):
         setattr(pipeline, name, timed(getattr(pipeline, name), key, add_time=False))
 
     for name, key in (("estimate_z_range", "z_range"), ("select_pairs", "pair_selection"), ("rectify", "rectification"),
-                      ("match_pair", "matching"), ("triangulate_disparity", "triangulation"),
-                      ("clean_and_fill", "fusion")):
+                      ("match_pair", "matching"), ("clean_and_fill", "fusion"),
+                      ("medians_by_cell", "fusion")):
         setattr(dsm, name, timed(getattr(dsm, name), key))
+    matcher._pixel_points = timed(matcher._pixel_points, "triangulation")    # dsm triangulates by chunks
     pipeline.estimate_z_range = dsm.estimate_z_range      # the loop calls it under its own name too
-    for name in ("add", "medians"):          # the spilled fusion (core/fusion.py) is fusion too
+    for name in ("add_keys", "medians"):     # the spilled fusion (core/fusion.py) is fusion too
         setattr(fusion.CellSpill, name, timed(getattr(fusion.CellSpill, name), "fusion"))
     for name in ("imread", "imwrite", "imdecode", "imencode"):
         setattr(cv2, name, timed(getattr(cv2, name), "photo_io"))

@@ -14,7 +14,6 @@ import time
 from collections import OrderedDict, deque
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Iterator
 
 import cv2
 import numpy as np
@@ -24,18 +23,18 @@ from .block import Block
 from .cluster import local, share, slots
 from .camera import backproject, ground_points
 from .errors import InputError, SettingsError
-from .fusion import CellSpill, medians_by_cell
+from .fusion import CellSpill, keys_fit, medians_by_cell, tile_keys
 from .glint import glint_mask, masked_share
 from .intersect import intersect_lines
 from .memory import release
-from .matcher import (MatchSettings, Pair, match_pair, rectify, rectifying_rotation,
-                      select_pairs, triangulate_disparity)
+from .matcher import (MatchSettings, Pair, disparity_points, match_pair, rectify, rectifying_rotation,
+                      select_pairs)
 from .photos import check_photo_size, read_gray, read_photo, to_gray8
-from .progress import CancelCheck, Progress, check_cancel
+from .progress import CancelCheck, Progress
 from .raster import Raster, grow_into, nan_range
 from .stats import DsmStats
 from .surface import Surface, WaterSurface
-from .threads import budget, cpu_count, share_of
+from .threads import budget, cpu_count, in_order, inner_threads, share_of
 
 
 @dataclass
@@ -64,9 +63,10 @@ def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float,
         j = int(np.argmin(d))
         pairs.append((min(i, j), max(i, j)))
     pairs = sorted(set(pairs), key=lambda p: p[0])[:: max(1, len(set(pairs)) // max_pairs)][:max_pairs]
-    sift = cv2.SIFT_create(nfeatures=3000)
-    z = []
-    for i, j in pairs:
+    def heights(pair: tuple[int, int]) -> NDArray[np.float64]:
+        """The heights of one pair's SIFT matches below the cameras (none when they match too little)."""
+        i, j = pair
+        sift = cv2.SIFT_create(nfeatures=3000)
         feats = []
         for k in (i, j):
             im = ims[k]
@@ -77,11 +77,11 @@ def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float,
             xy = np.array([p.pt for p in kp], dtype=np.float64).reshape(-1, 2)
             feats.append(((xy + 0.5) / scale, desc))     # OpenCV pixels of the small image → COLMAP
         if feats[0][1] is None or feats[1][1] is None or len(feats[0][1]) < 8 or len(feats[1][1]) < 8:
-            continue
+            return np.zeros(0)
         matches = cv2.BFMatcher(cv2.NORM_L2).knnMatch(feats[0][1], feats[1][1], k=2)
         good = [m[0] for m in matches if len(m) == 2 and m[0].distance < 0.75 * m[1].distance]
         if len(good) < 8:
-            continue
+            return np.zeros(0)
         a = feats[0][0][[m.queryIdx for m in good]]
         b = feats[1][0][[m.trainIdx for m in good]]
         da = backproject(block.camera_of(ims[i]), ims[i].pose, a)
@@ -91,7 +91,11 @@ def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float,
         gsd = block.mean_gsd(float(np.nanmedian(pts[:, 2]))) if np.isfinite(pts[:, 2]).any() else np.inf
         keep = np.isfinite(pts[:, 2]) & (np.nanmax(res, axis=1) < 3.0 * gsd)
         below = keep & (pts[:, 2] < np.min(centres[:, 2]))
-        z.append(pts[below, 2])
+        return pts[below, 2]
+
+    # The pairs side by side (OpenCV and numpy let go of the GIL), their heights in order.
+    with ThreadPoolExecutor(max_workers=max(1, min(len(pairs), inner_threads()))) as pool:
+        z = [h for h in pool.map(heights, pairs) if h.size]
     z = np.concatenate(z) if z else np.zeros(0)
     if z.size < 20:
         raise InputError(block.source, "could not find enough feature matches between neighbouring photos to "
@@ -113,15 +117,14 @@ def dsm_grid(block: Block, z_range: tuple[float, float], cell: float) -> "GridGe
     return GridGeometry(float(xmin), float(ymax), float(cell), float(cell), (rows, cols), block.crs)
 
 
-def _cell_medians(points: NDArray[np.float64], grid: Raster) -> tuple[NDArray[np.int64], NDArray[np.float32]]:
-    """(cell index, median z) of the cells this point set touches."""
-    col = np.floor((points[:, 0] - grid.x0) / grid.dx).astype(np.int64)
-    row = np.floor((grid.y0 - points[:, 1]) / grid.dy).astype(np.int64)
+def _grid_keys(points: NDArray[np.float64], grid: "GridGeometry") -> tuple[NDArray[np.uint32], NDArray[np.bool_]]:
+    """The fusion's keys (:func:`~.fusion.tile_keys`) of the cells the points fall in, and which points fall
+    in the grid at all."""
+    col = np.floor((points[:, 0] - grid.x0) / grid.dx)
+    row = np.floor((grid.y0 - points[:, 1]) / grid.dy)
     rows, cols = grid.shape
-    ok = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
-    # The heights as the fusion keeps them (float32); grids stay under 2**32 cells (build_dsm).
-    cells, med = medians_by_cell(row[ok] * cols + col[ok], points[ok, 2].astype(np.float32))
-    return cells.astype(np.int64), med.astype(np.float32)
+    ok = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)        # (whole numbers: as integers compare)
+    return tile_keys(row[ok], col[ok], grid.shape), ok
 
 
 def _local_median(data: NDArray[np.float64], scale: int, base: float | None = None) -> NDArray[np.float64]:
@@ -164,7 +167,8 @@ CLEAN_MAX_REGION = 4_000_000
 
 def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int = 64,
                    min_island_cells: int = 100, tile: int = CLEAN_TILE,
-                   max_region: int = CLEAN_MAX_REGION, in_place: bool = False) -> tuple[NDArray[np.float64], int, int]:
+                   max_region: int = CLEAN_MAX_REGION, in_place: bool = False,
+                   threads: int = 1) -> tuple[NDArray[np.float64], int, int]:
     """Drop outliers and islands, fill small holes; returns (data, cells dropped, cells filled).
 
     Outliers: cells farther than 4 cells from their 5×5 median or 8 cells from the
@@ -178,7 +182,9 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     so it is neither), and the heights are taken against one reference height of the whole grid (the
     middle of its range), so a tile's cells come out as the whole grid's would, in memory of one tile.
     ``in_place``: the result is written into ``data`` itself (a row of tiles is held back until the
-    next row has read its margin), so cleaning a survey's grid needs no second grid.
+    next row has read its margin), so cleaning a survey's grid needs no second grid. ``threads``: the tiles
+    of a row of tiles are cleaned that many at a time (each reads only ``data``, which the row does not
+    write: the same result).
     """
     # A patch reaching the margin's outer edge is at least the margin wide; past the filters' reach
     # (16 cells) that is more cells than an island or a hole may have.
@@ -192,31 +198,44 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     n_bad = n_fill = 0
     step = max(2, int(tile) // 2 * 2)            # even offsets: the half-resolution median keeps its phase
     held: deque = deque()                        # (first row, rows): results not yet written into ``data``
-    for r0 in range(0, h, step):
-        r1 = min(h, r0 + step)
-        band = np.empty((r1 - r0, w))
-        for c0 in range(0, w, step):
-            c1 = min(w, c0 + step)
-            a0, b0 = max(0, r0 - halo) // 2 * 2, max(0, c0 - halo) // 2 * 2
-            a1, b1 = min(h, r1 + halo), min(w, c1 + halo)
-            got, bad, fill = _clean_region(data[a0:a1, b0:b1], cell, max_hole_cells, min_island_cells, base)
-            core = (slice(r0 - a0, r1 - a0), slice(c0 - b0, c1 - b0))
-            band[:, c0:c1] = got[core]
-            n_bad += int(bad[core].sum())
-            n_fill += int(fill[core].sum())
-        held.append((r0, band))
-        # Rows the next row of tiles no longer reads (its margin starts ``halo`` rows above it) are final.
-        upto = h if r1 >= h else max(0, r1 - halo) // 2 * 2
-        while held and held[0][0] < upto:
+    pool = ThreadPoolExecutor(max_workers=threads) if threads > 1 and step < max(h, w) else None
+
+    def clean(box: tuple[int, int, int, int, int, int]) -> tuple[NDArray, int, int]:
+        """One tile (r0, r1, c0, c1) of the band: its cleaned cells and counts, from its region with margins."""
+        r0, r1, c0, c1, a0, b0 = box
+        a1, b1 = min(h, r1 + halo), min(w, c1 + halo)
+        got, bad, fill = _clean_region(data[a0:a1, b0:b1], cell, max_hole_cells, min_island_cells, base)
+        core = (slice(r0 - a0, r1 - a0), slice(c0 - b0, c1 - b0))
+        return got[core], int(bad[core].sum()), int(fill[core].sum())
+
+    try:
+        for r0 in range(0, h, step):
+            r1 = min(h, r0 + step)
+            band = np.empty((r1 - r0, w))
+            boxes = [(r0, r1, c0, min(w, c0 + step), max(0, r0 - halo) // 2 * 2, max(0, c0 - halo) // 2 * 2)
+                     for c0 in range(0, w, step)]
+            done = ((b, clean(b)) for b in boxes) if pool is None else in_order(lambda b: pool.submit(clean, b), boxes,
+                                                                                 threads, unit="tile", stage="cleaning")
+            for (_, _, c0, c1, _, _), (got, bad, fill) in done:
+                band[:, c0:c1] = got
+                n_bad += bad
+                n_fill += fill
+            held.append((r0, band))
+            # Rows the next row of tiles no longer reads (its margin starts ``halo`` rows above it) are final.
+            upto = h if r1 >= h else max(0, r1 - halo) // 2 * 2
+            while held and held[0][0] < upto:
+                a, rows = held.popleft()
+                n = min(len(rows), upto - a)
+                out[a:a + n] = rows[:n]
+                if n < len(rows):                  # the rows the next margin still reads: held on
+                    held.appendleft((a + n, rows[n:].copy()))
+                    break
+        while held:
             a, rows = held.popleft()
-            n = min(len(rows), upto - a)
-            out[a:a + n] = rows[:n]
-            if n < len(rows):                  # the rows the next margin still reads: held on
-                held.appendleft((a + n, rows[n:].copy()))
-                break
-    while held:
-        a, rows = held.popleft()
-        out[a:a + len(rows)] = rows
+            out[a:a + len(rows)] = rows
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     return out, n_bad, n_fill
 
 
@@ -282,10 +301,10 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
     n_threads = threads or min(4, cpu_count())
     inner = share_of(n_threads, min(n_threads, len(pairs)))
     gray = _GreyPhotos(block, scale, keep=2 * n_threads + 4, mask_glint=settings.mask_glint)
-    if geom.shape[0] * geom.shape[1] >= 1 << 32:   # the fusion's keys hold a cell index in 32 bits
+    if not keys_fit(geom.shape):                  # the fusion's keys hold a cell index in 32 bits
         raise SettingsError(f"a DSM of {geom.shape[1]}x{geom.shape[0]} cells is too large; give a larger cell size")
 
-    def one(pair: Pair) -> tuple[NDArray[np.int64], NDArray[np.float32], int, dict[int, float]]:
+    def one(pair: Pair) -> tuple[NDArray[np.uint32], NDArray[np.float32], int, dict[int, float]]:
         il, ir = block.images[pair.left], block.images[pair.right]
         with budget(inner):         # (the glint shares are kept by ``gray`` here: none to return)
             return _pair_cells(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose,
@@ -314,8 +333,8 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
                 return executor.submit(match_task, block.camera_of(il), il.path, il.pose, block.camera_of(ir),
                                        ir.path, ir.pose, _rect_depth_range(block, pair, search), scale, search,
                                        water, ior, geom, settings)
-        for pair, r in _in_order(submit, todo, window, progress, cancelled):
-            spill.add(r[0], r[1])
+        for pair, r in in_order(submit, todo, window, progress, cancelled):
+            spill.add_keys(r[0], r[1])
             n_points += r[2]
             for side, k in ((0, pair.left), (1, pair.right)):
                 if side in r[3]:
@@ -323,8 +342,8 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
         gray.cache.clear()
         release()                       # the matching's buffers, before the grid-sized stages
         # The tiles go to the cluster only when the spill lies in the run's folder (storage the workers share).
-        data = spill.medians(executor if spill_dir is not None else None)
-    data, n_out, n_fill = clean_and_fill(data, 0.5 * (geom.dx + geom.dy), in_place=True)
+        data = spill.medians(executor if spill_dir is not None else None, threads=n_threads)
+    data, n_out, n_fill = clean_and_fill(data, 0.5 * (geom.dx + geom.dy), in_place=True, threads=n_threads)
     notes = [f"{n_out} outlier cells dropped, {n_fill} hole cells filled"]
     shares = {block.images[k].name: v for k, v in sorted(gray.glint_share.items())}
     if settings.mask_glint and any(shares.values()):
@@ -351,7 +370,7 @@ def _search_heights(block: Block, z_range: tuple[float, float] | None, surface: 
 
 @dataclass(frozen=True)
 class GridGeometry:
-    """Where a DSM grid lies (what :func:`_cell_medians` needs of it), without its cells: a task argument."""
+    """Where a DSM grid lies (what :func:`_grid_keys` needs of it), without its cells: a task argument."""
     x0: float
     y0: float
     dx: float
@@ -372,22 +391,32 @@ class GridGeometry:
 
 def _pair_cells(cam_l, pose_l, cam_r, pose_r, depth: tuple[float, float], scale: float, search: tuple[float, float],
                 surface: Surface | None, ior: float | None, grid: GridGeometry, settings: MatchSettings,
-                grey_left, grey_right) -> tuple[NDArray[np.int64], NDArray[np.float32], int]:
-    """One pair rectified, matched, triangulated and reduced to its cell medians (the photos from the
-    ``grey_*`` callables, read only when the rectified pair is large enough to match)."""
+                grey_left, grey_right) -> tuple[NDArray[np.uint32], NDArray[np.float32], int]:
+    """One pair rectified, matched, triangulated and reduced to its cell medians: (the cells' fusion keys,
+    sorted, :func:`_grid_keys`; their medians; the points). The photos come from the ``grey_*`` callables,
+    read only when the rectified pair is large enough to match."""
     rect = rectify(cam_l, pose_l, cam_r, pose_r, depth, scale)
     if min(rect.size) < 16:
-        return np.zeros(0, np.int64), np.zeros(0, np.float32), 0
+        return np.zeros(0, np.uint32), np.zeros(0, np.float32), 0
     disp = match_pair(grey_left(), grey_right(), rect, depth, settings)
-    pts = triangulate_disparity(rect, disp, surface, ior)
-    pts = pts[(pts[:, 2] >= search[0]) & (pts[:, 2] <= search[1])]
-    idx, z = _cell_medians(pts, grid)
-    return idx, z, len(pts)
+    keys, heights = [], []
+    n = 0
+    for pts in disparity_points(rect, disp, surface, ior):       # a chunk of points at a time
+        pts = pts[(pts[:, 2] >= search[0]) & (pts[:, 2] <= search[1])]
+        n += len(pts)
+        k, ok = _grid_keys(pts, grid)
+        keys.append(k)
+        heights.append(pts[ok, 2].astype(np.float32))      # the heights as the fusion keeps them (float32)
+    del disp, pts
+    if not keys:
+        return np.zeros(0, np.uint32), np.zeros(0, np.float32), 0
+    cells, med = medians_by_cell(np.concatenate(keys), np.concatenate(heights))
+    return cells, med.astype(np.float32), n
 
 
 def match_task(cam_l, path_l: str, pose_l, cam_r, path_r: str, pose_r, depth: tuple[float, float], scale: float,
                search: tuple[float, float], surface: Surface | None, ior: float | None, grid: GridGeometry,
-               settings: MatchSettings) -> tuple[NDArray[np.int64], NDArray[np.float32], int, dict[int, float]]:
+               settings: MatchSettings) -> tuple[NDArray[np.uint32], NDArray[np.float32], int, dict[int, float]]:
     """One pair's cell medians on a worker (top level and plain data, so it pickles): the same
     :func:`_pair_cells` as the embedded run, the photos read here (a few kept per process); with the
     glint shares of the photos it read, by side (0 left, 1 right)."""
@@ -470,31 +499,6 @@ class _GreyPhotos:
             while len(self.cache) > self.keep:
                 self.cache.popitem(last=False)
         return img
-
-
-def _in_order(submit, items: list, window: int, progress: Progress | None,
-              cancelled: CancelCheck | None) -> Iterator[tuple]:
-    """(item, result) of ``submit(item)`` (a future) for every item, in order, at most ``window`` in flight
-    (what is kept waiting is bounded too); progress after each, cancel between."""
-    pending: deque = deque()
-    queue = deque(items)
-    done = 0
-    try:
-        while queue or pending:
-            while queue and len(pending) < max(1, window):
-                it = queue.popleft()
-                pending.append((it, submit(it)))
-            if cancelled is not None and cancelled():
-                check_cancel(cancelled, "dense matching")
-            it, fut = pending.popleft()
-            result = fut.result()
-            done += 1
-            if progress is not None:
-                progress(done, len(items), f"pair {done}")
-            yield it, result
-    finally:
-        for _, f in pending:
-            f.cancel()
 
 
 def _rect_depth_range(block: Block, pair: Pair, search: tuple[float, float]) -> tuple[float, float]:

@@ -9,13 +9,18 @@ as fusing everything at once, and the same whether the tiles are reduced here or
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import sys
 import tempfile
-from concurrent.futures import Executor
+from concurrent.futures import Executor, ThreadPoolExecutor
+from typing import Iterator
 
 import numpy as np
 from numpy.typing import NDArray
+
+from .threads import in_order
 
 
 #: One spilled entry: the cell's index inside its tile and the pair's median height there.
@@ -31,6 +36,25 @@ def clean_spills(folder: str) -> None:
         for name in os.listdir(folder):
             if name.startswith(SPILL_PREFIX):
                 shutil.rmtree(os.path.join(folder, name), ignore_errors=True)
+
+
+def tile_keys(rows: NDArray[np.integer], cols: NDArray[np.integer], shape: tuple[int, int],
+              tile: int = TILE) -> NDArray[np.uint32]:
+    """The cells (row, column) of a grid of ``shape`` as keys in tile-major order: the tile's number times
+    ``tile``² plus the cell's place in its tile (row-major), so that sorted keys come grouped by tile and,
+    inside a tile, in the order of its cells (:func:`keys_fit`: they fit in 32 bits; rows and columns ≥ 0)."""
+    tiles_c = np.uint32(-(-int(shape[1]) // tile))
+    r, c = np.asarray(rows).astype(np.uint32), np.asarray(cols).astype(np.uint32)
+    t = np.uint32(tile)
+    if tile & (tile - 1) == 0:                  # a power of two: shifts and masks
+        s, m = np.uint32(tile.bit_length() - 1), np.uint32(tile - 1)
+        return (((r >> s) * tiles_c + (c >> s)) << (s + s)) + ((r & m) << s) + (c & m)
+    return ((r // t) * tiles_c + c // t) * (t * t) + (r % t) * t + c % t
+
+
+def keys_fit(shape: tuple[int, int], tile: int = TILE) -> bool:
+    """Whether every cell of a grid of ``shape`` has a 32-bit :func:`tile_keys` key (its tiles whole)."""
+    return -(-int(shape[0]) // tile) * -(-int(shape[1]) // tile) * tile * tile <= 1 << 32
 
 
 class CellSpill:
@@ -55,43 +79,50 @@ class CellSpill:
         return os.path.join(self.folder, f"tile_{tile:06d}.bin")
 
     def add(self, idx: NDArray[np.int64], z: NDArray[np.float32]) -> None:
-        """Append one pair's cells (flat grid indices) and heights to their tiles' files."""
-        if idx.size == 0:
-            return
+        """Append one pair's cells (flat grid indices, any order) and heights to their tiles' files."""
         rows, cols = np.divmod(np.asarray(idx, dtype=np.int64), self.shape[1])
-        tr, tc = rows // self.tile, cols // self.tile
-        tile = tr * self.tiles[1] + tc
-        # Tile numbers in 16 bits when they fit: numpy's stable sort is a radix sort then.
-        order = np.argsort(tile.astype(np.uint16) if self.tiles[0] * self.tiles[1] <= 1 << 16 else tile,
-                           kind="stable")
-        tile = tile[order]
-        entries = np.empty(idx.size, dtype=ENTRY)
-        entries["cell"] = ((rows - tr * self.tile) * self.tile + (cols - tc * self.tile))[order]
-        entries["z"] = np.asarray(z, dtype=np.float32)[order]
+        keys = tile_keys(rows, cols, self.shape, self.tile)
+        order = np.argsort(keys, kind="stable")
+        self.add_keys(keys[order], np.asarray(z, dtype=np.float32)[order])
+
+    def add_keys(self, keys: NDArray[np.uint32], z: NDArray[np.float32]) -> None:
+        """Append one pair's cells, as sorted :func:`tile_keys` of this spill's tile, and heights: each tile's
+        run of them is one write (no sort here)."""
+        if keys.size == 0:
+            return
+        per = self.tile * self.tile
+        tile = keys // np.uint32(per)
+        entries = np.empty(keys.size, dtype=ENTRY)
+        entries["cell"] = keys - tile * np.uint32(per)
+        entries["z"] = z
         cuts = np.flatnonzero(np.r_[True, tile[1:] != tile[:-1], True])
         for a, b in zip(cuts[:-1], cuts[1:]):
             with open(self.path(int(tile[a])), "ab") as fh:
                 fh.write(memoryview(entries[a:b]).cast("B"))
-        self.entries += int(idx.size)
+        self.entries += int(keys.size)
 
-    def medians(self, executor: Executor | None = None) -> NDArray[np.float64]:
+    def medians(self, executor: Executor | None = None, threads: int = 1) -> NDArray[np.float64]:
         """The grid: the median height per cell over every pair (NaN where no pair saw it).
 
         ``executor``: where the tiles are reduced, one task each (the spill folder must then be on
-        storage the workers share); default here, one tile after the other."""
+        storage the workers share); default here, on ``threads`` threads (a few tiles in flight)."""
         data = np.full(self.shape, np.nan)
         todo = [k for k in range(self.tiles[0] * self.tiles[1]) if os.path.isfile(self.path(k))]
-        if executor is None:
-            done = ((k, tile_medians(self.path(k), self.tile)) for k in todo)
-        else:
-            futures = [(k, executor.submit(tile_medians, self.path(k), self.tile)) for k in todo]
-            done = ((k, f.result()) for k, f in futures)
-        for k, (cells, med) in done:
-            tr, tc = divmod(k, self.tiles[1])
-            r0, c0 = tr * self.tile, tc * self.tile
-            view = data[r0:r0 + self.tile, c0:c0 + self.tile]
-            r, c = np.divmod(cells.astype(np.int64), self.tile)
-            view[r, c] = med
+        with contextlib.ExitStack() as stack:
+            if executor is None and threads <= 1:
+                done: Iterator = ((k, tile_medians(self.path(k), self.tile)) for k in todo)
+            elif executor is None:
+                pool = stack.enter_context(ThreadPoolExecutor(max_workers=threads))
+                done = in_order(lambda k: pool.submit(tile_medians, self.path(k), self.tile), todo, 2 * threads)
+            else:
+                futures = [(k, executor.submit(tile_medians, self.path(k), self.tile)) for k in todo]
+                done = ((k, f.result()) for k, f in futures)
+            for k, (cells, med) in done:
+                tr, tc = divmod(k, self.tiles[1])
+                r0, c0 = tr * self.tile, tc * self.tile
+                view = data[r0:r0 + self.tile, c0:c0 + self.tile]
+                r, c = np.divmod(cells.astype(np.int64), self.tile)
+                view[r, c] = med
         return data
 
 
@@ -101,27 +132,56 @@ def tile_medians(path: str, tile: int) -> tuple[NDArray[np.uint32], NDArray[np.f
 
 
 def cell_medians(entries: NDArray) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
-    """The median height per cell of ``ENTRY`` records: :func:`medians_by_cell`."""
-    return medians_by_cell(entries["cell"], entries["z"])
+    """The median height per cell of ``ENTRY`` records: :func:`sorted_medians`."""
+    return sorted_medians(entries["cell"], entries["z"])
 
 
 def medians_by_cell(cells: NDArray, z: NDArray[np.float32]) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
     """The median of float32 heights per cell (cells below 2**32), as :func:`~.raster.group_median` gives
     it: (distinct cells in order, medians).
 
-    One sort of 64-bit keys (the cell in the high half, the height's bits made to sort as the heights do in
-    the low half) instead of a two-key lexsort: the same order of heights within each cell, several times
-    faster."""
+    The entries grouped by cell (a stable sort of the cells: fast on the runs a pair's or a spill's cells
+    come in); a cell of one height has it, one of two their mean; only the cells of three or more sort
+    their heights (:func:`_sorted_medians`). A pair's points give most cells one or two."""
     if cells.size == 0:
         return np.zeros(0, np.uint32), np.zeros(0)
+    cells = np.asarray(cells).astype(np.uint32, copy=False)
+    z = np.asarray(z, dtype=np.float32)
+    order = np.argsort(cells, kind="stable")
+    c, zz = cells[order], z[order]
+    del order
+    starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
+    counts = np.diff(np.r_[starts, c.size])
+    out = zz[starts].astype(np.float64)                # one height: itself (as 0.5 * (z + z) is)
+    two = counts == 2
+    at = starts[two]
+    out[two] = 0.5 * (zz[at].astype(np.float64) + zz[at + 1].astype(np.float64))
+    many = counts > 2
+    if many.any():
+        take = np.repeat(many, counts)
+        out[many] = sorted_medians(c[take], zz[take])[1]
+    return c[starts], out
+
+
+def sorted_medians(cells: NDArray, z: NDArray[np.float32]) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
+    """:func:`medians_by_cell` by one sort of 64-bit keys (the cell in the high half, the height's bits made
+    to sort as the heights do in the low half) instead of a two-key lexsort: the same order of heights within
+    each cell. For entries of many heights a cell (a spill's tile); a stable sort, which merges the runs of
+    sorted cells that a tile's pairs append."""
     bits = np.ascontiguousarray(z, dtype=np.float32).view(np.uint32)
-    sortable = np.where(bits & np.uint32(0x80000000), ~bits, bits | np.uint32(0x80000000))
-    key = (cells.astype(np.uint64) << np.uint64(32)) | sortable.astype(np.uint64)
-    key.sort()
-    cell = (key >> np.uint64(32)).astype(np.uint32)
-    low = (key & np.uint64(0xFFFFFFFF)).astype(np.uint32)
-    z = np.where(low & np.uint32(0x80000000), low & np.uint32(0x7FFFFFFF), ~low).view(np.float32)
+    key = np.asarray(cells).astype(np.uint64)
+    key <<= np.uint64(32)
+    key |= np.where(bits & np.uint32(0x80000000), ~bits, bits | np.uint32(0x80000000))
+    key.sort(kind="stable")
+    words = key.view(np.uint32).reshape(-1, 2)                  # each key's two halves, no copy
+    high = 1 if sys.byteorder == "little" else 0
+    cell, low = words[:, high], words[:, 1 - high]
     starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
     counts = np.diff(np.r_[starts, cell.size])
     lo, hi = starts + (counts - 1) // 2, starts + counts // 2
-    return cell[starts], 0.5 * (z[lo].astype(np.float64) + z[hi].astype(np.float64))
+
+    def height(at: NDArray[np.intp]) -> NDArray[np.float64]:
+        b = low[at]
+        return np.where(b & np.uint32(0x80000000), b & np.uint32(0x7FFFFFFF), ~b).view(np.float32).astype(np.float64)
+
+    return cell[starts].copy(), 0.5 * (height(lo) + height(hi))

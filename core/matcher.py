@@ -13,6 +13,7 @@ convert to the photos' COLMAP coordinates through :func:`to_opencv_pixels`.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -66,11 +67,15 @@ def select_pairs(block: Block, z_ground: float, settings: MatchSettings = MatchS
     foot = [ground_points(block.camera_of(im), im.pose, z_ground,
                           step=max(2, max(block.camera_of(im).width, block.camera_of(im).height) // 24)) for im in ims]
     samples = np.concatenate(foot)
+    # The samples sorted by x: each footprint's box is a slice of them, then a test in y.
+    by_x = np.argsort(samples[:, 0], kind="stable")
+    xs = samples[by_x, 0]
     seen: list[NDArray[np.int64]] = []
     for im, f in zip(ims, foot):
         cam = block.camera_of(im)
         lo, hi = f[:, :2].min(axis=0), f[:, :2].max(axis=0)
-        near = np.flatnonzero(np.all((samples[:, :2] >= lo) & (samples[:, :2] <= hi), axis=1))
+        near = by_x[np.searchsorted(xs, lo[0], "left"):np.searchsorted(xs, hi[0], "right")]
+        near = np.sort(near[(samples[near, 1] >= lo[1]) & (samples[near, 1] <= hi[1])])
         px = project(cam, im.pose, samples[near])
         ok = np.all(np.isfinite(px), axis=1) & (px[:, 0] >= 0) & (px[:, 0] <= cam.width) \
             & (px[:, 1] >= 0) & (px[:, 1] <= cam.height)
@@ -80,8 +85,14 @@ def select_pairs(block: Block, z_ground: float, settings: MatchSettings = MatchS
     ratio = np.linalg.norm(centres[:, None] - centres[None], axis=2) / np.maximum(dist, 1e-9)
     cand: list[Pair] = []
     masks: list[NDArray[np.int64]] = []
+    mark = np.zeros(len(samples), dtype=bool)       # the samples photo ``i`` sees (row-major pairs: i by i)
+    marked = -1
     for i, j in zip(*np.nonzero(np.triu((ratio >= settings.min_base_ratio) & (ratio <= settings.max_base_ratio), 1))):
-        both = np.intersect1d(seen[i], seen[j], assume_unique=True)
+        if i != marked:
+            mark[:] = False
+            mark[seen[i]] = True
+            marked = i
+        both = seen[j][mark[seen[j]]]               # sorted, as seen[j] is
         overlap = float(len(both) / max(1, len(seen[i])))
         if overlap >= settings.min_overlap:
             cand.append(Pair(int(i), int(j), float(ratio[i, j]), overlap))
@@ -280,11 +291,30 @@ def match_pair(gray_l: NDArray[np.uint8], gray_r: NDArray[np.uint8], rect: Recti
 def triangulate_disparity(rect: Rectification, disp: NDArray[np.float32], surface: WaterSurface | None = None,
                           n_water: float | None = None, stride: int = 1) -> NDArray[np.float64]:
     """3D points (N, 3) of every matched left pixel; refracted rays when a surface and index are given."""
+    parts = list(disparity_points(rect, disp, surface, n_water, stride))
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
+
+
+#: Matched pixels are triangulated this many at a time (bounded memory: (chunk, 2, 3, 3) refracted systems).
+TRIANGULATE_CHUNK = 200_000
+
+
+def disparity_points(rect: Rectification, disp: NDArray[np.float32], surface: WaterSurface | None = None,
+                     n_water: float | None = None, stride: int = 1) -> Iterator[NDArray[np.float64]]:
+    """:func:`triangulate_disparity` by chunks of :data:`TRIANGULATE_CHUNK` matched pixels (in row-major
+    order): the same points, never more than one chunk's worth of work arrays at once."""
     rows, cols = np.nonzero(np.isfinite(disp[::stride, ::stride]))
-    rows, cols = rows * stride, cols * stride
-    d = disp[rows, cols].astype(np.float64)
+    if stride != 1:
+        rows, cols = rows * stride, cols * stride
+    for s in range(0, len(rows), TRIANGULATE_CHUNK):
+        r, c = rows[s:s + TRIANGULATE_CHUNK], cols[s:s + TRIANGULATE_CHUNK]
+        yield _pixel_points(rect, r, c, disp[r, c].astype(np.float64), surface, n_water)
+
+
+def _pixel_points(rect: Rectification, rows: NDArray[np.intp], cols: NDArray[np.intp], d: NDArray[np.float64],
+                  surface: WaterSurface | None, n_water: float | None) -> NDArray[np.float64]:
+    """The 3D points of left pixels (rows, cols) matched at disparities ``d`` (unmatched ones left out)."""
     c_l = cols.astype(np.float64)
-    c_r = c_l - d
     r = rows.astype(np.float64)
     if surface is None or n_water is None:
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -298,12 +328,8 @@ def triangulate_disparity(rect: Rectification, disp: NDArray[np.float32], surfac
             rot = rect.rotation[i]
             out[:, i] = rect.centres[0][i] + u1 * rot[0] + v1 * rot[1] + depth * rot[2]
         return out
+    c_r = c_l - d
     dirs = np.stack([rect.rays(c_l, r, 0), rect.rays(c_r, r, 1)], axis=1)
     centres = np.broadcast_to(np.stack(rect.centres)[None], dirs.shape)
-    out = []
-    for s in range(0, len(d), 200_000):      # bounded memory: (chunk, 2, 3, 3) systems
-        res = triangulate(centres[s:s + 200_000], dirs[s:s + 200_000], surface, n_water)
-        out.append(res.points)
-    pts = np.concatenate(out) if out else np.zeros((0, 3))
+    pts = triangulate(centres, dirs, surface, n_water).points
     return pts[np.all(np.isfinite(pts), axis=1)]
-

@@ -8,6 +8,7 @@ centre of its cell. Readers of pixel-is-point files (GeoTIFF RasterPixelIsPoint,
 from __future__ import annotations
 
 import hashlib
+import sys
 from dataclasses import InitVar, dataclass, field, replace
 
 import cv2
@@ -225,22 +226,35 @@ def _grow_rings(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int 
     rings before it, touching only its own cells (the loop filters the whole grid once a round)."""
     if not np.isfinite(data).any():
         return
+    if data.size >= 1 << 32:                    # (cells are numbered in 32 bits below)
+        grow_by_rounds(data, todo, rounds)
+        return
     h, w = data.shape
     dist = cv2.distanceTransform(todo.view(np.uint8), cv2.DIST_C, 3).ravel()
-    # The cells to fill (distance 1 up to ``rounds``; the valid ones are at 0), a slice of the grid at a
-    # time: no grid-sized masks beside the distances.
+    # The cells to fill (distance 1 up to ``rounds``; the valid ones are at 0) as one sorted array of
+    # keys, the ring in the high half and the cell in the low: ring by ring, each ring's cells in order.
+    # Counted, then written, a slice of the grid at a time: no grid-sized masks beside the distances.
     top = np.inf if rounds is None else float(rounds)
     step = 1 << 20
-    cells = np.concatenate([np.flatnonzero((dist[a:a + step] >= 1) & (dist[a:a + step] <= top)) + a
-                            for a in range(0, dist.size, step)])
-    if not cells.size:
+    slices = range(0, dist.size, step)
+    n = sum(int(np.count_nonzero((dist[a:a + step] >= 1) & (dist[a:a + step] <= top))) for a in slices)
+    if not n:
         return
-    ring = dist[cells]
+    keys = np.empty(n, np.uint64)
+    at = 0
+    for a in slices:
+        sel = np.flatnonzero((dist[a:a + step] >= 1) & (dist[a:a + step] <= top))
+        k = keys[at:at + sel.size]
+        k[:] = dist[a + sel]
+        k <<= np.uint64(32)
+        k |= (sel + a).astype(np.uint64)
+        at += sel.size
     del dist
-    order = np.argsort(ring, kind="stable")
-    cells, ring = cells[order], ring[order]
+    keys.sort()
+    words = keys.view(np.uint32).reshape(-1, 2)                 # (ring, cell) halves, no copy
+    high = 1 if sys.byteorder == "little" else 0
+    ring, cells = words[:, high], words[:, 1 - high]
     cuts = np.flatnonzero(np.r_[True, ring[1:] != ring[:-1], True])
-    del order, ring
     # The cells themselves, not a padded copy of the grid: neighbours off the grid are taken as nodata.
     work = data if data.flags.c_contiguous else np.ascontiguousarray(data)
     flat = work.reshape(-1)
@@ -250,14 +264,14 @@ def _grow_rings(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int 
         # A ring's values from the rings before it only (all computed, then written), by chunks of cells.
         vals = np.empty(b - a)
         for c0 in range(a, b, 1 << 16):
-            at = cells[c0:min(b, c0 + (1 << 16))]
+            at = cells[c0:min(b, c0 + (1 << 16))].astype(np.int64)
             r, c = at // w, at % w
             rr, cc = r[:, None] + dr[None, :], c[:, None] + dc[None, :]
             inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
             near = np.where(inside, flat[np.where(inside, rr * w + cc, 0)], np.nan)
             ok = np.isfinite(near)
             vals[c0 - a:c0 - a + len(at)] = np.where(ok, near, 0.0).sum(axis=1) / ok.sum(axis=1)
-        flat[cells[a:b]] = vals
+        flat[cells[a:b].astype(np.int64)] = vals
     if work is not data:
         data[...] = work
 

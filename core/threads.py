@@ -10,7 +10,10 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
+from collections import deque
 from typing import Iterator
+
+from .progress import CancelCheck, Progress, check_cancel
 
 _LOCAL = threading.local()
 
@@ -42,3 +45,28 @@ def budget(threads: int) -> Iterator[None]:
         yield
     finally:
         _LOCAL.budget = old
+
+
+def in_order(submit, items: list, window: int, progress: Progress | None = None,
+             cancelled: CancelCheck | None = None, unit: str = "pair", stage: str = "dense matching") -> Iterator[tuple]:
+    """(item, result) of ``submit(item)`` (a future) for every item, in order, at most ``window`` in flight
+    (what is kept waiting is bounded too); progress after each ("pair 12"), cancel between (in ``stage``)."""
+    pending: deque = deque()
+    queue = deque(items)
+    done = 0
+    try:
+        while queue or pending:
+            while queue and len(pending) < max(1, window):
+                it = queue.popleft()
+                pending.append((it, submit(it)))
+            if cancelled is not None and cancelled():
+                check_cancel(cancelled, stage)
+            it, fut = pending.popleft()
+            result = fut.result()
+            done += 1
+            if progress is not None:
+                progress(done, len(items), f"{unit} {done}")
+            yield it, result
+    finally:
+        for _, f in pending:
+            f.cancel()

@@ -153,3 +153,67 @@ def test_clean_and_fill_by_tiles_equals_the_whole_grid():
             got, bad, fill = clean_and_fill(mine, 0.1, tile=tile, max_region=0, in_place=True)
             assert got is mine and (bad, fill) == (bad_w, fill_w), tile
             assert np.array_equal(got, whole, equal_nan=True), tile
+        # The tiles of a row on threads (in place too): the same.
+        for tile, threads in ((128, 2), (300, 3)):
+            mine = z.copy()
+            got, bad, fill = clean_and_fill(mine, 0.1, tile=tile, max_region=0, in_place=True, threads=threads)
+            assert got is mine and (bad, fill) == (bad_w, fill_w), (tile, threads)
+            assert np.array_equal(got, whole, equal_nan=True), (tile, threads)
+
+
+def test_medians_by_cell_are_group_medians_to_the_bit():
+    """The fast median (one or two heights a cell without sorting them) and the sorted one, against the
+    definition (raster.group_median: a lexsort), on cells of one to many heights, ties and signed zeros."""
+    from bathywarp.core.fusion import medians_by_cell, sorted_medians
+
+    rng = np.random.default_rng(11)
+    for t in range(30):
+        n = int(rng.integers(1, 20_000))
+        cells = rng.integers(0, int(rng.integers(1, 2 * n)), n).astype(np.uint32)
+        if t % 3 == 0:
+            z = rng.choice(np.array([-0.0, 0.0, 1.5, -2.25, 3.1, -7.75], np.float32), n)
+        else:
+            z = rng.normal(-3.0, 4.0, n).astype(np.float32)
+        ref_cells, ref, _ = group_median(cells.astype(np.int64), z.astype(np.float64))
+        for fn in (medians_by_cell, sorted_medians):
+            got_cells, got = fn(cells, z)
+            assert np.array_equal(got_cells, ref_cells), (t, fn.__name__)
+            # bit for bit, but a median of +0 and -0 may come out either signed zero
+            assert np.array_equal(got, ref) and np.array_equal(got.view(np.uint64)[got != 0],
+                                                               ref.view(np.uint64)[ref != 0]), (t, fn.__name__)
+
+
+def test_tile_keys_sort_cells_by_tile_then_row_major_inside():
+    from bathywarp.core.fusion import keys_fit, tile_keys
+
+    rng = np.random.default_rng(5)
+    for shape, tile in (((700, 1100), 512), ((301, 257), 100), ((4000, 9000), 256)):
+        r = rng.integers(0, shape[0], 5000)
+        c = rng.integers(0, shape[1], 5000)
+        tiles_c = -(-shape[1] // tile)
+        expect = ((r // tile) * tiles_c + c // tile) * tile * tile + (r % tile) * tile + c % tile
+        assert np.array_equal(tile_keys(r, c, shape, tile).astype(np.int64), expect)
+        assert np.array_equal(tile_keys(r.astype(float), c.astype(float), shape, tile).astype(np.int64), expect)
+    assert keys_fit((65536, 65536), 512) and not keys_fit((65537, 65536), 512)
+
+
+def test_spilled_keys_and_threads_give_the_same_grid(tmp_path):
+    """Pairs added as sorted tile keys (what the matcher hands over) and reduced on threads: the grid of
+    flat indices reduced on one thread."""
+    from bathywarp.core.fusion import tile_keys
+
+    rng = np.random.default_rng(8)
+    shape = (700, 1100)
+    pairs = _pairs(rng, shape, 40)
+    with CellSpill(shape, str(tmp_path), tile=128) as spill:
+        for p in pairs:
+            spill.add(*p)
+        expect = spill.medians()
+    assert np.isfinite(expect).sum() > 100_000
+    with CellSpill(shape, str(tmp_path), tile=128) as spill:
+        for idx, z in pairs:
+            keys = tile_keys(*np.divmod(idx, shape[1]), shape, 128)
+            order = np.argsort(keys, kind="stable")
+            spill.add_keys(keys[order], z[order])
+        got = spill.medians(threads=3)
+    assert np.array_equal(got, expect, equal_nan=True)
