@@ -34,7 +34,7 @@ from .progress import CancelCheck, Progress
 from .raster import Raster, grow_into, nan_range
 from .stats import DsmStats
 from .surface import Surface, WaterSurface
-from .threads import budget, cpu_count, in_order, inner_threads, share_of
+from .threads import budget, cpu_count, in_order, share_of
 
 
 @dataclass
@@ -63,10 +63,9 @@ def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float,
         j = int(np.argmin(d))
         pairs.append((min(i, j), max(i, j)))
     pairs = sorted(set(pairs), key=lambda p: p[0])[:: max(1, len(set(pairs)) // max_pairs)][:max_pairs]
-    def heights(pair: tuple[int, int]) -> NDArray[np.float64]:
-        """The heights of one pair's SIFT matches below the cameras (none when they match too little)."""
-        i, j = pair
-        sift = cv2.SIFT_create(nfeatures=3000)
+    sift = cv2.SIFT_create(nfeatures=3000)
+    z = []
+    for i, j in pairs:
         feats = []
         for k in (i, j):
             im = ims[k]
@@ -77,11 +76,11 @@ def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float,
             xy = np.array([p.pt for p in kp], dtype=np.float64).reshape(-1, 2)
             feats.append(((xy + 0.5) / scale, desc))     # OpenCV pixels of the small image → COLMAP
         if feats[0][1] is None or feats[1][1] is None or len(feats[0][1]) < 8 or len(feats[1][1]) < 8:
-            return np.zeros(0)
+            continue
         matches = cv2.BFMatcher(cv2.NORM_L2).knnMatch(feats[0][1], feats[1][1], k=2)
         good = [m[0] for m in matches if len(m) == 2 and m[0].distance < 0.75 * m[1].distance]
         if len(good) < 8:
-            return np.zeros(0)
+            continue
         a = feats[0][0][[m.queryIdx for m in good]]
         b = feats[1][0][[m.trainIdx for m in good]]
         da = backproject(block.camera_of(ims[i]), ims[i].pose, a)
@@ -91,11 +90,7 @@ def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float,
         gsd = block.mean_gsd(float(np.nanmedian(pts[:, 2]))) if np.isfinite(pts[:, 2]).any() else np.inf
         keep = np.isfinite(pts[:, 2]) & (np.nanmax(res, axis=1) < 3.0 * gsd)
         below = keep & (pts[:, 2] < np.min(centres[:, 2]))
-        return pts[below, 2]
-
-    # The pairs side by side (OpenCV and numpy let go of the GIL), their heights in order.
-    with ThreadPoolExecutor(max_workers=max(1, min(len(pairs), inner_threads()))) as pool:
-        z = [h for h in pool.map(heights, pairs) if h.size]
+        z.append(pts[below, 2])
     z = np.concatenate(z) if z else np.zeros(0)
     if z.size < 20:
         raise InputError(block.source, "could not find enough feature matches between neighbouring photos to "

@@ -160,6 +160,7 @@ class DsmFile:
         if self._window is None or not (self._window[0] <= first and end <= self._window[0] + len(self._window[1])):
             h, w = self.shape
             stop = min(h, max(end, first + self.WINDOW_CELLS // max(1, w)))
+            self._window = None                  # (let go of before the next is read: one window at a time)
             self._window = (first, load_dsm(self.path, origin=self.origin, rows=(first, stop)).data)
         a, data = self._window
         return data[first - a:end - a]

@@ -358,6 +358,7 @@ def _iteration(run: _Run, k: int, resume_with: Raster | None) -> IterationStats 
     if not new.valid.any():
         return f"iteration {k}'s DSM came out empty (no cell matched); nothing of it was kept"
     _save_dsm(new, run.block, f.dsm(k))
+    release()                                   # (what the matching and the fusion let go of, before reading)
     # The last DSM read by windows as the change needs them: one grid in memory here, not two.
     st.change = surface_change(new, DsmFile(f.dsm(k - 1), run.block.origin), _level(run, new))
     st.valid_share = float(new.valid.mean())
