@@ -162,8 +162,7 @@ CLEAN_MAX_REGION = 4_000_000
 
 def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int = 64,
                    min_island_cells: int = 100, tile: int = CLEAN_TILE,
-                   max_region: int = CLEAN_MAX_REGION, in_place: bool = False,
-                   threads: int = 1) -> tuple[NDArray[np.float64], int, int]:
+                   max_region: int = CLEAN_MAX_REGION, in_place: bool = False) -> tuple[NDArray[np.float64], int, int]:
     """Drop outliers and islands, fill small holes; returns (data, cells dropped, cells filled).
 
     Outliers: cells farther than 4 cells from their 5×5 median or 8 cells from the
@@ -177,9 +176,7 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     so it is neither), and the heights are taken against one reference height of the whole grid (the
     middle of its range), so a tile's cells come out as the whole grid's would, in memory of one tile.
     ``in_place``: the result is written into ``data`` itself (a row of tiles is held back until the
-    next row has read its margin), so cleaning a survey's grid needs no second grid. ``threads``: the tiles
-    of a row of tiles are cleaned that many at a time (each reads only ``data``, which the row does not
-    write: the same result).
+    next row has read its margin), so cleaning a survey's grid needs no second grid.
     """
     # A patch reaching the margin's outer edge is at least the margin wide; past the filters' reach
     # (16 cells) that is more cells than an island or a hole may have.
@@ -193,44 +190,31 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     n_bad = n_fill = 0
     step = max(2, int(tile) // 2 * 2)            # even offsets: the half-resolution median keeps its phase
     held: deque = deque()                        # (first row, rows): results not yet written into ``data``
-    pool = ThreadPoolExecutor(max_workers=threads) if threads > 1 and step < max(h, w) else None
-
-    def clean(box: tuple[int, int, int, int, int, int]) -> tuple[NDArray, int, int]:
-        """One tile (r0, r1, c0, c1) of the band: its cleaned cells and counts, from its region with margins."""
-        r0, r1, c0, c1, a0, b0 = box
-        a1, b1 = min(h, r1 + halo), min(w, c1 + halo)
-        got, bad, fill = _clean_region(data[a0:a1, b0:b1], cell, max_hole_cells, min_island_cells, base)
-        core = (slice(r0 - a0, r1 - a0), slice(c0 - b0, c1 - b0))
-        return got[core], int(bad[core].sum()), int(fill[core].sum())
-
-    try:
-        for r0 in range(0, h, step):
-            r1 = min(h, r0 + step)
-            band = np.empty((r1 - r0, w))
-            boxes = [(r0, r1, c0, min(w, c0 + step), max(0, r0 - halo) // 2 * 2, max(0, c0 - halo) // 2 * 2)
-                     for c0 in range(0, w, step)]
-            done = ((b, clean(b)) for b in boxes) if pool is None else in_order(lambda b: pool.submit(clean, b), boxes,
-                                                                                 threads, unit="tile", stage="cleaning")
-            for (_, _, c0, c1, _, _), (got, bad, fill) in done:
-                band[:, c0:c1] = got
-                n_bad += bad
-                n_fill += fill
-            held.append((r0, band))
-            # Rows the next row of tiles no longer reads (its margin starts ``halo`` rows above it) are final.
-            upto = h if r1 >= h else max(0, r1 - halo) // 2 * 2
-            while held and held[0][0] < upto:
-                a, rows = held.popleft()
-                n = min(len(rows), upto - a)
-                out[a:a + n] = rows[:n]
-                if n < len(rows):                  # the rows the next margin still reads: held on
-                    held.appendleft((a + n, rows[n:].copy()))
-                    break
-        while held:
+    for r0 in range(0, h, step):
+        r1 = min(h, r0 + step)
+        band = np.empty((r1 - r0, w))
+        for c0 in range(0, w, step):
+            c1 = min(w, c0 + step)
+            a0, b0 = max(0, r0 - halo) // 2 * 2, max(0, c0 - halo) // 2 * 2
+            a1, b1 = min(h, r1 + halo), min(w, c1 + halo)
+            got, bad, fill = _clean_region(data[a0:a1, b0:b1], cell, max_hole_cells, min_island_cells, base)
+            core = (slice(r0 - a0, r1 - a0), slice(c0 - b0, c1 - b0))
+            band[:, c0:c1] = got[core]
+            n_bad += int(bad[core].sum())
+            n_fill += int(fill[core].sum())
+        held.append((r0, band))
+        # Rows the next row of tiles no longer reads (its margin starts ``halo`` rows above it) are final.
+        upto = h if r1 >= h else max(0, r1 - halo) // 2 * 2
+        while held and held[0][0] < upto:
             a, rows = held.popleft()
-            out[a:a + len(rows)] = rows
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
+            n = min(len(rows), upto - a)
+            out[a:a + n] = rows[:n]
+            if n < len(rows):                  # the rows the next margin still reads: held on
+                held.appendleft((a + n, rows[n:].copy()))
+                break
+    while held:
+        a, rows = held.popleft()
+        out[a:a + len(rows)] = rows
     return out, n_bad, n_fill
 
 
@@ -338,7 +322,9 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
         release()                       # the matching's buffers, before the grid-sized stages
         # The tiles go to the cluster only when the spill lies in the run's folder (storage the workers share).
         data = spill.medians(executor if spill_dir is not None else None, threads=n_threads)
-    data, n_out, n_fill = clean_and_fill(data, 0.5 * (geom.dx + geom.dy), in_place=True, threads=n_threads)
+    release()                           # (the tiles' work, before the cleaning's)
+    data, n_out, n_fill = clean_and_fill(data, 0.5 * (geom.dx + geom.dy), in_place=True)
+    release()
     notes = [f"{n_out} outlier cells dropped, {n_fill} hole cells filled"]
     shares = {block.images[k].name: v for k, v in sorted(gray.glint_share.items())}
     if settings.mask_glint and any(shares.values()):

@@ -127,13 +127,12 @@ class CellSpill:
 
 
 def tile_medians(path: str, tile: int) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
-    """One tile's spilled entries reduced to (cell inside the tile, median height): a task."""
-    return cell_medians(np.fromfile(path, dtype=ENTRY))
-
-
-def cell_medians(entries: NDArray) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
-    """The median height per cell of ``ENTRY`` records: :func:`sorted_medians`."""
-    return sorted_medians(entries["cell"], entries["z"])
+    """One tile's spilled entries reduced to (cell inside the tile, median height): a task
+    (:func:`sorted_medians`, the entries let go of once their keys are made)."""
+    entries = np.fromfile(path, dtype=ENTRY)
+    key = _height_keys(entries["cell"], entries["z"])
+    del entries
+    return _key_medians(key)
 
 
 def medians_by_cell(cells: NDArray, z: NDArray[np.float32]) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
@@ -164,14 +163,28 @@ def medians_by_cell(cells: NDArray, z: NDArray[np.float32]) -> tuple[NDArray[np.
 
 
 def sorted_medians(cells: NDArray, z: NDArray[np.float32]) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
-    """:func:`medians_by_cell` by one sort of 64-bit keys (the cell in the high half, the height's bits made
-    to sort as the heights do in the low half) instead of a two-key lexsort: the same order of heights within
-    each cell. For entries of many heights a cell (a spill's tile); a stable sort, which merges the runs of
-    sorted cells that a tile's pairs append."""
-    bits = np.ascontiguousarray(z, dtype=np.float32).view(np.uint32)
+    """:func:`medians_by_cell` by one sort of 64-bit keys (:func:`_height_keys`) instead of a two-key lexsort:
+    the same order of heights within each cell. For entries of many heights a cell (a spill's tile)."""
+    return _key_medians(_height_keys(cells, z))
+
+
+def _height_keys(cells: NDArray, z: NDArray[np.float32]) -> NDArray[np.uint64]:
+    """Keys that sort as (cell, height): the cell in the high half, the height's bits in the low half made to
+    sort as the heights do (sign bit set on positives, every bit flipped on negatives); made in place."""
     key = np.asarray(cells).astype(np.uint64)
     key <<= np.uint64(32)
-    key |= np.where(bits & np.uint32(0x80000000), ~bits, bits | np.uint32(0x80000000))
+    low = np.array(z, dtype=np.float32).view(np.uint32)        # (its own copy: rewritten below)
+    flip = low >> np.uint32(31)                                 # 1 on negatives: flip every bit, else the sign
+    flip *= np.uint32(0x7FFFFFFF)
+    flip |= np.uint32(0x80000000)
+    low ^= flip
+    key |= low
+    return key
+
+
+def _key_medians(key: NDArray[np.uint64]) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
+    """(distinct cells, median height of each) of :func:`_height_keys` (sorted here, in place; a stable sort,
+    which merges the runs of sorted cells that a tile's pairs append)."""
     key.sort(kind="stable")
     words = key.view(np.uint32).reshape(-1, 2)                  # each key's two halves, no copy
     high = 1 if sys.byteorder == "little" else 0

@@ -193,7 +193,7 @@ def grow_into(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int | 
     """Fill the ``todo`` cells in place, ring by ring, with the mean of their valid 3×3 neighbours."""
     todo = todo & ~np.isfinite(data)
     if todo.any() and np.array_equal(todo, ~np.isfinite(data)):
-        _grow_rings(data, todo, rounds)
+        _grow_rings(data, rounds)
     else:
         grow_by_rounds(data, todo, rounds)
 
@@ -216,62 +216,83 @@ def grow_by_rounds(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: i
         k += 1
 
 
+#: The ring fill takes its cells from the distances a group of rings at a time, about this many cells a group.
+RING_GROUP_CELLS = 1 << 21
 #: The 8 neighbours of a cell, as (row, column) steps.
 _NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
 
-def _grow_rings(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: int | None) -> None:
+def _grow_rings(data: NDArray[np.float64], rounds: int | None) -> None:
     """:func:`grow_into` where every nodata cell is to be filled: the round that fills a cell is its
     chessboard distance to the valid cells (one distance transform), and each ring is filled from the
     rings before it, touching only its own cells (the loop filters the whole grid once a round)."""
     if not np.isfinite(data).any():
         return
     if data.size >= 1 << 32:                    # (cells are numbered in 32 bits below)
-        grow_by_rounds(data, todo, rounds)
+        grow_by_rounds(data, ~np.isfinite(data), rounds)
         return
     h, w = data.shape
-    dist = cv2.distanceTransform(todo.view(np.uint8), cv2.DIST_C, 3).ravel()
-    # The cells to fill (distance 1 up to ``rounds``; the valid ones are at 0) as one sorted array of
-    # keys, the ring in the high half and the cell in the low: ring by ring, each ring's cells in order.
-    # Counted, then written, a slice of the grid at a time: no grid-sized masks beside the distances.
+    dist = cv2.distanceTransform((~np.isfinite(data)).view(np.uint8), cv2.DIST_C, 3).ravel()
+    # The cells to fill (distance 1 up to ``rounds``; the valid ones are at 0), ring by ring, each ring's
+    # cells in order: taken from the distances a group of rings at a time (about RING_GROUP_CELLS cells a
+    # group, as sorted keys: the ring in the high half, the cell in the low), a slice of the grid at a
+    # time. No grid-sized array beside the distances, and no array of every cell to fill at once.
     top = np.inf if rounds is None else float(rounds)
     step = 1 << 20
     slices = range(0, dist.size, step)
-    n = sum(int(np.count_nonzero((dist[a:a + step] >= 1) & (dist[a:a + step] <= top))) for a in slices)
-    if not n:
-        return
-    keys = np.empty(n, np.uint64)
-    at = 0
+    per_ring = np.zeros(1, np.int64)
     for a in slices:
-        sel = np.flatnonzero((dist[a:a + step] >= 1) & (dist[a:a + step] <= top))
-        k = keys[at:at + sel.size]
-        k[:] = dist[a + sel]
-        k <<= np.uint64(32)
-        k |= (sel + a).astype(np.uint64)
-        at += sel.size
-    del dist
-    keys.sort()
-    words = keys.view(np.uint32).reshape(-1, 2)                 # (ring, cell) halves, no copy
-    high = 1 if sys.byteorder == "little" else 0
-    ring, cells = words[:, high], words[:, 1 - high]
-    cuts = np.flatnonzero(np.r_[True, ring[1:] != ring[:-1], True])
+        d = dist[a:a + step]
+        n = np.bincount(d[(d >= 1) & (d <= top)].astype(np.intp))
+        if n.size > per_ring.size:
+            n[:per_ring.size] += per_ring
+            per_ring = n
+        else:
+            per_ring[:n.size] += n
+    if not per_ring.sum():
+        return
     # The cells themselves, not a padded copy of the grid: neighbours off the grid are taken as nodata.
     work = data if data.flags.c_contiguous else np.ascontiguousarray(data)
     flat = work.reshape(-1)
     dr = np.array([d[0] for d in _NEIGHBOURS])
     dc = np.array([d[1] for d in _NEIGHBOURS])
-    for a, b in zip(cuts[:-1], cuts[1:]):
-        # A ring's values from the rings before it only (all computed, then written), by chunks of cells.
-        vals = np.empty(b - a)
-        for c0 in range(a, b, 1 << 16):
-            at = cells[c0:min(b, c0 + (1 << 16))].astype(np.int64)
-            r, c = at // w, at % w
-            rr, cc = r[:, None] + dr[None, :], c[:, None] + dc[None, :]
-            inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-            near = np.where(inside, flat[np.where(inside, rr * w + cc, 0)], np.nan)
-            ok = np.isfinite(near)
-            vals[c0 - a:c0 - a + len(at)] = np.where(ok, near, 0.0).sum(axis=1) / ok.sum(axis=1)
-        flat[cells[a:b].astype(np.int64)] = vals
+    high = 1 if sys.byteorder == "little" else 0
+    cum = np.cumsum(per_ring)
+    first = 1
+    while first < per_ring.size:
+        # Rings first .. last - 1: as many as hold about RING_GROUP_CELLS cells (one ring at least).
+        last = max(first + 1, int(np.searchsorted(cum, cum[first - 1] + RING_GROUP_CELLS, side="right")))
+        last = min(last, per_ring.size)
+        parts = []
+        for a in slices:
+            d = dist[a:a + step]
+            sel = np.flatnonzero((d >= first) & (d < last))
+            key = d[sel].astype(np.uint64)
+            key <<= np.uint64(32)
+            key |= (sel + a).astype(np.uint64)
+            parts.append(key)
+        keys = np.concatenate(parts)
+        del parts
+        if not keys.size:
+            first = last
+            continue
+        keys.sort()
+        words = keys.view(np.uint32).reshape(-1, 2)             # (ring, cell) halves, no copy
+        ring, cells = words[:, high], words[:, 1 - high]
+        cuts = np.flatnonzero(np.r_[True, ring[1:] != ring[:-1], True])
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            # A ring's values from the rings before it only (all computed, then written), by chunks of cells.
+            vals = np.empty(b - a)
+            for c0 in range(a, b, 1 << 16):
+                at = cells[c0:min(b, c0 + (1 << 16))].astype(np.int64)
+                r, c = at // w, at % w
+                rr, cc = r[:, None] + dr[None, :], c[:, None] + dc[None, :]
+                inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+                near = np.where(inside, flat[np.where(inside, rr * w + cc, 0)], np.nan)
+                ok = np.isfinite(near)
+                vals[c0 - a:c0 - a + len(at)] = np.where(ok, near, 0.0).sum(axis=1) / ok.sum(axis=1)
+            flat[cells[a:b].astype(np.int64)] = vals
+        first = last
     if work is not data:
         data[...] = work
 
@@ -285,7 +306,8 @@ def extended(raster: Raster, cells: int, in_place: bool = False) -> Raster:
     filled (for a caller that lets go of it; no second grid).
     """
     data = raster.data if in_place else raster.data.copy()
-    grow_into(data, ~np.isfinite(data), rounds=cells)
+    if not np.isfinite(data).all():             # every nodata cell to fill: ring by ring (grow_into's way)
+        _grow_rings(data, cells)
     return raster.with_data(data, copy=False)
 
 
@@ -315,14 +337,23 @@ def nan_percentiles(data: NDArray[np.float64], q: tuple[float, float], bins: int
     pos = [(int(cum[-1]) - 1) * p / 100.0 for p in q]
     ranks = sorted({k for x in pos for k in (int(np.floor(x)), int(np.ceil(x)))})
     wanted = {k: int(np.searchsorted(cum, k, side="right")) for k in ranks}      # the bin of each rank (0-based)
-    # The heights of those bins (np.histogram's bins are half-open but the last, which holds its upper edge).
+    # The heights of those bins only (np.histogram's bins are half-open but the last, which holds its upper
+    # edge; it places a height by these very edges), sorted: a few bins' worth, not the grid between them.
     edges = np.linspace(lo, hi, bins + 1)
-    first, last = edges[min(wanted.values())], edges[max(wanted.values()) + 1]
-    near = np.sort(np.concatenate([v[(v >= first) & (v <= last)] for v in
-                                   (data[r:r + band] for r in range(0, data.shape[0], band))]))
-    start = int(cum[min(wanted.values()) - 1]) if min(wanted.values()) else 0     # heights below ``first``
-    # (heights equal to ``last`` that belong to the next bin sort after every wanted rank: harmless)
-    value = {k: float(near[k - start]) for k in ranks}
+    chosen = sorted(set(wanted.values()))
+    found: dict[int, list] = {b: [] for b in chosen}
+    for r in range(0, data.shape[0], band):
+        v = data[r:r + band]
+        for b in chosen:
+            upper = (v <= edges[b + 1]) if b == bins - 1 else (v < edges[b + 1])
+            found[b].append(v[(v >= edges[b]) & upper])
+    value = {}
+    for b in chosen:
+        heights = np.sort(np.concatenate(found[b]))
+        start = int(cum[b - 1]) if b else 0                # heights in the bins below
+        for k in ranks:
+            if wanted[k] == b:
+                value[k] = float(heights[min(k - start, heights.size - 1)])
     out = []
     for x in pos:
         a, b = value[int(np.floor(x))], value[int(np.ceil(x))]

@@ -48,9 +48,9 @@ def budget(threads: int) -> Iterator[None]:
 
 
 def in_order(submit, items: list, window: int, progress: Progress | None = None,
-             cancelled: CancelCheck | None = None, unit: str = "pair", stage: str = "dense matching") -> Iterator[tuple]:
+             cancelled: CancelCheck | None = None) -> Iterator[tuple]:
     """(item, result) of ``submit(item)`` (a future) for every item, in order, at most ``window`` in flight
-    (what is kept waiting is bounded too); progress after each ("pair 12"), cancel between (in ``stage``)."""
+    (what is kept waiting is bounded too); progress after each ("pair 12"), cancel between."""
     pending: deque = deque()
     queue = deque(items)
     done = 0
@@ -60,12 +60,12 @@ def in_order(submit, items: list, window: int, progress: Progress | None = None,
                 it = queue.popleft()
                 pending.append((it, submit(it)))
             if cancelled is not None and cancelled():
-                check_cancel(cancelled, stage)
+                check_cancel(cancelled, "dense matching")
             it, fut = pending.popleft()
             result = fut.result()
             done += 1
             if progress is not None:
-                progress(done, len(items), f"{unit} {done}")
+                progress(done, len(items), f"pair {done}")
             yield it, result
     finally:
         for _, f in pending:

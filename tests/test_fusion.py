@@ -153,12 +153,6 @@ def test_clean_and_fill_by_tiles_equals_the_whole_grid():
             got, bad, fill = clean_and_fill(mine, 0.1, tile=tile, max_region=0, in_place=True)
             assert got is mine and (bad, fill) == (bad_w, fill_w), tile
             assert np.array_equal(got, whole, equal_nan=True), tile
-        # The tiles of a row on threads (in place too): the same.
-        for tile, threads in ((128, 2), (300, 3)):
-            mine = z.copy()
-            got, bad, fill = clean_and_fill(mine, 0.1, tile=tile, max_region=0, in_place=True, threads=threads)
-            assert got is mine and (bad, fill) == (bad_w, fill_w), (tile, threads)
-            assert np.array_equal(got, whole, equal_nan=True), (tile, threads)
 
 
 def test_medians_by_cell_are_group_medians_to_the_bit():
