@@ -141,7 +141,7 @@ def medians_by_cell(cells: NDArray, z: NDArray[np.float32]) -> tuple[NDArray[np.
 
     The entries grouped by cell (a stable sort of the cells: fast on the runs a pair's or a spill's cells
     come in); a cell of one height has it, one of two their mean; only the cells of three or more sort
-    their heights (:func:`_sorted_medians`). A pair's points give most cells one or two."""
+    their heights (:func:`sorted_medians`). A pair's points give most cells one or two."""
     if cells.size == 0:
         return np.zeros(0, np.uint32), np.zeros(0)
     cells = np.asarray(cells).astype(np.uint32, copy=False)
