@@ -24,8 +24,8 @@ the simulator's beach, 80 % / 60 % overlap, grey PNG) at a reduced size, 1000 x 
   total / floor.
 
 Growth with the photo count: every stage fitted as ``a + b * n`` through the measured blocks;
-when 300 photos are not run (the default: ``--counts 15,60``), the 300-photo row is extrapolated
-from those fits, matching and SGBM by the pair count the matcher chooses for the 300-photo
+when 300 photos are not run (the default: ``--counts 15,60``; two blocks at least), the 300-photo
+row is extrapolated from those fits, matching and SGBM by the pair count the matcher chooses for the 300-photo
 block (computed, it needs no photos), and marked as such.
 
 Usage: python bench/scale.py [--counts 15,60[,300]] [--format WxH] [--full] [--iterations K]
@@ -306,7 +306,9 @@ def main() -> None:
         print(f"  {n:>6}{r['floor']['pairs']:>7}{r['correct']['total']:>9.1f}{r['floor_total']:>9.1f}"
               f"{r['correct']['total'] / r['floor_total']:>7.2f}{r['correct']['total'] / n:>11.2f}"
               f"{r['correct']['max_rss_mb']:>9.0f}")
-    if 300 not in rows and len(ns) >= 1:
+    if 300 not in rows and len(ns) == 1:
+        print("  (one block: no growth to fit; give two or more --counts to extrapolate to 300 photos)")
+    if 300 not in rows and len(ns) >= 2:
         pairs300 = _run_child("pairs", n=300, fmt=list(fmt))["pairs"]
         pr = [rows[n]["floor"]["pairs"] for n in ns]
         # per-pair stages on the pair count, per-photo ones on the photo count
@@ -322,7 +324,7 @@ def main() -> None:
         c = rows[ns[-1]]["correct"]
         floor300 = c["dsm_passes"] * (a_s + b_s * pairs300) + c["warp_passes"] * (a_i + b_i * 300)
         a_m, b_m = _fit(ns, [rows[n]["correct"]["max_rss_mb"] for n in ns])
-        mem300 = f"{a_m + b_m * 300:>9.0f}" if len(ns) > 1 else f"{'-':>9}"   # (one block: no growth to fit)
+        mem300 = f"{a_m + b_m * 300:>9.0f}"
         print(f"  {300:>6}{pairs300:>7}{est['total']:>9.1f}{floor300:>9.1f}{est['total'] / floor300:>7.2f}"
               f"{est['total'] / 300:>11.2f}{mem300}   <- extrapolated (a + b*n through "
               f"{', '.join(map(str, ns))} photos; per-pair stages on the 300-photo block's {pairs300} pairs)")
