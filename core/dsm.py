@@ -388,8 +388,8 @@ def _pair_cells(cam_l, pose_l, cam_r, pose_r, depth: tuple[float, float], scale:
         k, ok = _grid_keys(pts, grid)
         keys.append(k)
         heights.append(pts[ok, 2].astype(np.float32))      # the heights as the fusion keeps them (float32)
-    del disp, pts
-    if not keys:
+    del disp
+    if not keys:                        # (no pixel matched)
         return np.zeros(0, np.uint32), np.zeros(0, np.float32), 0
     cells, med = medians_by_cell(np.concatenate(keys), np.concatenate(heights))
     return cells, med.astype(np.float32), n

@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
-import sys
 import tempfile
 from concurrent.futures import Executor, ThreadPoolExecutor
 from typing import Iterator
@@ -20,6 +19,7 @@ from typing import Iterator
 import numpy as np
 from numpy.typing import NDArray
 
+from .raster import key_halves
 from .threads import in_order
 
 
@@ -186,9 +186,7 @@ def _key_medians(key: NDArray[np.uint64]) -> tuple[NDArray[np.uint32], NDArray[n
     """(distinct cells, median height of each) of :func:`_height_keys` (sorted here, in place; a stable sort,
     which merges the runs of sorted cells that a tile's pairs append)."""
     key.sort(kind="stable")
-    words = key.view(np.uint32).reshape(-1, 2)                  # each key's two halves, no copy
-    high = 1 if sys.byteorder == "little" else 0
-    cell, low = words[:, high], words[:, 1 - high]
+    cell, low = key_halves(key)
     starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
     counts = np.diff(np.r_[starts, cell.size])
     lo, hi = starts + (counts - 1) // 2, starts + counts // 2

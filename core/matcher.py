@@ -89,7 +89,8 @@ def select_pairs(block: Block, z_ground: float, settings: MatchSettings = MatchS
     marked = -1
     for i, j in zip(*np.nonzero(np.triu((ratio >= settings.min_base_ratio) & (ratio <= settings.max_base_ratio), 1))):
         if i != marked:
-            mark[:] = False
+            if marked >= 0:
+                mark[seen[marked]] = False
             mark[seen[i]] = True
             marked = i
         both = seen[j][mark[seen[j]]]               # sorted, as seen[j] is

@@ -216,6 +216,13 @@ def grow_by_rounds(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: i
         k += 1
 
 
+def key_halves(keys: NDArray[np.uint64]) -> tuple[NDArray[np.uint32], NDArray[np.uint32]]:
+    """(high, low) 32-bit halves of 64-bit keys, as views (no copy)."""
+    words = keys.view(np.uint32).reshape(-1, 2)
+    high = 1 if sys.byteorder == "little" else 0
+    return words[:, high], words[:, 1 - high]
+
+
 #: The ring fill takes its cells from the distances a group of rings at a time, about this many cells a group.
 RING_GROUP_CELLS = 1 << 21
 #: The 8 neighbours of a cell, as (row, column) steps.
@@ -256,7 +263,6 @@ def _grow_rings(data: NDArray[np.float64], rounds: int | None) -> None:
     flat = work.reshape(-1)
     dr = np.array([d[0] for d in _NEIGHBOURS])
     dc = np.array([d[1] for d in _NEIGHBOURS])
-    high = 1 if sys.byteorder == "little" else 0
     cum = np.cumsum(per_ring)
     first = 1
     while first < per_ring.size:
@@ -277,8 +283,7 @@ def _grow_rings(data: NDArray[np.float64], rounds: int | None) -> None:
             first = last
             continue
         keys.sort()
-        words = keys.view(np.uint32).reshape(-1, 2)             # (ring, cell) halves, no copy
-        ring, cells = words[:, high], words[:, 1 - high]
+        ring, cells = key_halves(keys)
         cuts = np.flatnonzero(np.r_[True, ring[1:] != ring[:-1], True])
         for a, b in zip(cuts[:-1], cuts[1:]):
             # A ring's values from the rings before it only (all computed, then written), by chunks of cells.
@@ -353,7 +358,7 @@ def nan_percentiles(data: NDArray[np.float64], q: tuple[float, float], bins: int
         start = int(cum[b - 1]) if b else 0                # heights in the bins below
         for k in ranks:
             if wanted[k] == b:
-                value[k] = float(heights[min(k - start, heights.size - 1)])
+                value[k] = float(heights[k - start])
     out = []
     for x in pos:
         a, b = value[int(np.floor(x))], value[int(np.ceil(x))]

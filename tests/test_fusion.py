@@ -211,3 +211,21 @@ def test_spilled_keys_and_threads_give_the_same_grid(tmp_path):
             spill.add_keys(keys[order], z[order])
         got = spill.medians(threads=3)
     assert np.array_equal(got, expect, equal_nan=True)
+
+
+def test_a_pair_with_no_match_gives_no_cells():
+    """A pair whose photos hold nothing to match (black: no content) gives no cells, not an error."""
+    from bathywarp.core.dsm import _pair_cells, _rect_depth_range, _search_heights, dsm_grid
+    from bathywarp.core.matcher import MatchSettings, select_pairs
+    from bathywarp.sim.scene import FlightPlan, make_survey
+
+    block = make_survey(FlightPlan(width=320, height_px=240, strips=1, photos_per_strip=3, seed=1), 1.34).block
+    (lo, hi), search = _search_heights(block, (-6.0, 2.0), None, None)
+    pair = select_pairs(block, 0.5 * (lo + hi), MatchSettings())[0]
+    il, ir = block.images[pair.left], block.images[pair.right]
+    cam = block.camera_of(il)
+    black = np.zeros((cam.height, cam.width), np.uint8)
+    cells, z, n = _pair_cells(cam, il.pose, block.camera_of(ir), ir.pose, _rect_depth_range(block, pair, search), 1.0,
+                              search, None, None, dsm_grid(block, (lo, hi), 0.5), MatchSettings(),
+                              lambda: black, lambda: black)
+    assert cells.dtype == np.uint32 and cells.size == 0 and z.size == 0 and n == 0
