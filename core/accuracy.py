@@ -16,7 +16,7 @@ def compare_surfaces(dsm: Raster, reference: Raster, water_level, min_depth: flo
     the water's height per cell of ``dsm`` (an array of its shape: a tilted or raster surface).
     """
     ref = reference.sample_at(dsm)
-    err = dsm.data - ref
+    err = np.subtract(dsm.data, ref, dtype=np.float64)      # (a float32 DSM's heights in float64)
     out: dict = {}
     for name, sel in (("seabed", ref < water_level - min_depth), ("land", ref > water_level)):
         known = sel & np.isfinite(ref)
@@ -31,7 +31,7 @@ def compare_surfaces(dsm: Raster, reference: Raster, water_level, min_depth: flo
                 use = known & np.isfinite(err)
                 zw = water_level[use] if np.ndim(water_level) else water_level
                 depth_true = zw - ref[use]
-                depth_dsm = zw - dsm.data[use]
+                depth_dsm = zw - dsm.data[use].astype(np.float64)
                 row["depth_ratio"] = float(np.median(depth_dsm / depth_true))
         out[name] = row
     return out

@@ -100,7 +100,7 @@ def check_overlap(raster: Raster, block: Block, path: str) -> float:
     """Refuse a DSM in another CRS than the cameras (:func:`check_same_crs`) or with no valid cell under the
     photos; returns the share of footprint samples it covers."""
     check_same_crs(raster, block, path)
-    z = nan_percentiles(raster.data, (50, 50))[0] if raster.valid.any() else 0.0    # the median, no copy
+    z = nan_percentiles(raster.data, (50, 50))[0] if raster.valid_cells() else 0.0    # the median, no copy
     pts = np.concatenate([ground_points(block.camera_of(im), im.pose, z, max(2, max(block.camera_of(im).width,
                           block.camera_of(im).height) // 16)) for im in block.images])
     share = float(np.isfinite(raster.sample_nearest(pts[:, 0], pts[:, 1])).mean())

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .raster import Raster
+from .raster import Raster, row_bands
 from .stats import SurfaceChange
 
 
@@ -46,13 +46,12 @@ def surface_change(new: Raster, old, water_level) -> SurfaceChange:
     """
     xs, ys = new.x_centres(), new.y_centres()
     level = np.asarray(water_level, dtype=np.float64)
-    band = max(1, (1 << 18) // max(1, len(xs)))
     n, total, total_abs, total_sq = 0, 0.0, 0.0, 0.0
-    for r in range(0, len(ys), band):
-        gx, gy = np.meshgrid(xs, ys[r:r + band])
+    for rows in row_bands(new.data, 1 << 18):
+        gx, gy = np.meshgrid(xs, ys[rows])
         prev = old.sample(gx, gy)
-        cur = new.data[r:r + band]
-        w = level[r:r + band] if level.ndim == 2 else level
+        cur = new.data[rows].astype(np.float64, copy=False)           # (a float32 DSM compared in float64)
+        w = level[rows] if level.ndim == 2 else level
         sub = np.isfinite(prev) & np.isfinite(cur) & ((cur < w) | (prev < w))
         d = (cur - prev)[sub]
         n += int(d.size)

@@ -47,8 +47,8 @@ class DsmResult:
     glint_share: dict[str, float] = field(default_factory=dict)   # photo name: share masked as glint
 
     def stats(self) -> DsmStats:
-        v = self.raster.valid
-        return DsmStats(self.pairs, self.points, int(v.size), int(v.sum()), round(self.seconds, 2), list(self.notes),
+        r = self.raster
+        return DsmStats(self.pairs, self.points, int(r.data.size), r.valid_cells(), round(self.seconds, 2), list(self.notes),
                         dict(self.glint_share))
 
 
@@ -163,7 +163,8 @@ CLEAN_MAX_REGION = 4_000_000
 def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int = 64,
                    min_island_cells: int = 100, tile: int = CLEAN_TILE,
                    max_region: int = CLEAN_MAX_REGION, in_place: bool = False) -> tuple[NDArray[np.float64], int, int]:
-    """Drop outliers and islands, fill small holes; returns (data, cells dropped, cells filled).
+    """Drop outliers and islands, fill small holes; returns (data, cells dropped, cells filled). ``data``
+    float64 or float32 (a DSM as its file holds it): the result is of its type, computed in float64.
 
     Outliers: cells farther than 4 cells from their 5×5 median or 8 cells from the
     median of about 10×10 cells around them (a slope of about 40°). Islands: patches of fewer than
@@ -192,7 +193,7 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     held: deque = deque()                        # (first row, rows): results not yet written into ``data``
     for r0 in range(0, h, step):
         r1 = min(h, r0 + step)
-        band = np.empty((r1 - r0, w))
+        band = np.empty((r1 - r0, w), dtype=data.dtype)
         for c0 in range(0, w, step):
             c1 = min(w, c0 + step)
             a0, b0 = max(0, r0 - halo) // 2 * 2, max(0, c0 - halo) // 2 * 2
@@ -203,6 +204,7 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
             n_bad += int(bad[core].sum())
             n_fill += int(fill[core].sum())
         held.append((r0, band))
+        del band                                 # (held only there: let go of once written, before the next)
         # Rows the next row of tiles no longer reads (its margin starts ``halo`` rows above it) are final.
         upto = h if r1 >= h else max(0, r1 - halo) // 2 * 2
         while held and held[0][0] < upto:
@@ -220,8 +222,8 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
 
 def _clean_region(data: NDArray[np.float64], cell: float, max_hole_cells: int, min_island_cells: int,
                   base: float) -> tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
-    """:func:`clean_and_fill` on one region: (cleaned heights, cells dropped, cells filled)."""
-    out = data.copy()
+    """:func:`clean_and_fill` on one region: (cleaned heights in float64, cells dropped, cells filled)."""
+    out = data.astype(np.float64)
     bad = np.zeros(out.shape, dtype=bool)
     for scale, limit in ((1, 4.0 * cell), (2, 8.0 * cell)):
         med = _local_median(out, scale, base)
@@ -321,7 +323,9 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
         gray.cache.clear()
         release()                       # the matching's buffers, before the grid-sized stages
         # The tiles go to the cluster only when the spill lies in the run's folder (storage the workers share).
-        data = spill.medians(executor if spill_dir is not None else None, threads=n_threads)
+        # The grid in float32, the type a DSM is written in (a survey's grid in half the memory; the
+        # cleaning computes in float64 and rounds once).
+        data = spill.medians(executor if spill_dir is not None else None, threads=n_threads, dtype=np.float32)
     release()                           # (the tiles' work, before the cleaning's)
     data, n_out, n_fill = clean_and_fill(data, 0.5 * (geom.dx + geom.dy), in_place=True)
     release()
@@ -364,7 +368,7 @@ class GridGeometry:
         return cls(grid.x0, grid.y0, grid.dx, grid.dy, tuple(grid.shape), grid.crs)
 
     def raster(self, data: NDArray[np.float64]) -> Raster:
-        """A raster of these cells holding ``data`` (float64, of this shape; it becomes the raster's own)."""
+        """A raster of these cells holding ``data`` (float64 or float32, of this shape; it becomes the raster's own)."""
         if tuple(data.shape) != tuple(self.shape):
             raise SettingsError(f"raster data has shape {data.shape}, expected {self.shape}")
         return Raster(data, self.x0, self.y0, self.dx, self.dy, crs=self.crs, copy=False)

@@ -101,12 +101,14 @@ class CellSpill:
                 fh.write(memoryview(entries[a:b]).cast("B"))
         self.entries += int(keys.size)
 
-    def medians(self, executor: Executor | None = None, threads: int = 1) -> NDArray[np.float64]:
-        """The grid: the median height per cell over every pair (NaN where no pair saw it).
+    def medians(self, executor: Executor | None = None, threads: int = 1,
+                dtype: type = np.float64) -> NDArray[np.float64]:
+        """The grid: the median height per cell over every pair (NaN where no pair saw it), in ``dtype``
+        (float32: as a DSM file holds it, in half the memory; each median is rounded once, as writing it would).
 
         ``executor``: where the tiles are reduced, one task each (the spill folder must then be on
         storage the workers share); default here, on ``threads`` threads (a few tiles in flight)."""
-        data = np.full(self.shape, np.nan)
+        data = np.full(self.shape, np.nan, dtype=dtype)
         todo = [k for k in range(self.tiles[0] * self.tiles[1]) if os.path.isfile(self.path(k))]
         with contextlib.ExitStack() as stack:
             if executor is None and threads <= 1:
@@ -127,12 +129,21 @@ class CellSpill:
 
 
 def tile_medians(path: str, tile: int) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
-    """One tile's spilled entries reduced to (cell inside the tile, median height): a task
-    (:func:`sorted_medians`, the entries let go of once their keys are made)."""
-    entries = np.fromfile(path, dtype=ENTRY)
-    key = _height_keys(entries["cell"], entries["z"])
-    del entries
-    return _key_medians(key)
+    """One tile's spilled entries reduced to (cell inside the tile, median height): a task (as
+    :func:`sorted_medians`, the keys made in the array the file is read into)."""
+    return _key_medians(_file_keys(path))
+
+
+def _file_keys(path: str) -> NDArray[np.uint64]:
+    """:func:`_height_keys` of a spill file's entries, made in the array the file is read into (an entry is
+    8 bytes: as a little-endian 64-bit number, the cell in its low half, the height's bits in its high
+    half): half a tile's entries more at the peak, not twice them."""
+    key = np.fromfile(path, dtype=np.dtype("<u8")).astype(np.uint64, copy=False)
+    z, cell = key_halves(key)                   # (views: the height's bits, the cell)
+    cells = cell.copy()
+    _height_order(z, out=cell)                  # the low half: the height's bits, made to sort
+    z[...] = cells                              # the high half: the cell
+    return key
 
 
 def medians_by_cell(cells: NDArray, z: NDArray[np.float32]) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
@@ -170,16 +181,21 @@ def sorted_medians(cells: NDArray, z: NDArray[np.float32]) -> tuple[NDArray[np.u
 
 def _height_keys(cells: NDArray, z: NDArray[np.float32]) -> NDArray[np.uint64]:
     """Keys that sort as (cell, height): the cell in the high half, the height's bits in the low half made to
-    sort as the heights do (sign bit set on positives, every bit flipped on negatives); made in place."""
+    sort as the heights do (:func:`_height_order`); made in place."""
     key = np.asarray(cells).astype(np.uint64)
     key <<= np.uint64(32)
     low = np.array(z, dtype=np.float32).view(np.uint32)        # (its own copy: rewritten below)
-    flip = low >> np.uint32(31)                                 # 1 on negatives: flip every bit, else the sign
+    key |= _height_order(low, out=low)
+    return key
+
+
+def _height_order(bits: NDArray[np.uint32], out: NDArray[np.uint32]) -> NDArray[np.uint32]:
+    """float32 heights' bits made to sort as the heights do, into ``out`` (may be ``bits``): the sign bit set
+    on positives, every bit flipped on negatives."""
+    flip = bits >> np.uint32(31)                # 1 on negatives
     flip *= np.uint32(0x7FFFFFFF)
     flip |= np.uint32(0x80000000)
-    low ^= flip
-    key |= low
-    return key
+    return np.bitwise_xor(bits, flip, out=out)
 
 
 def _key_medians(key: NDArray[np.uint64]) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:

@@ -52,7 +52,7 @@ from tifffile import TIFF
 from .atomic import atomic_path
 from .errors import InputError, SettingsError
 from .limits import DEFAULT_MAX_CELLS, check_cells
-from .raster import Raster
+from .raster import Raster, row_bands
 from .threads import inner_threads
 
 _TAG_SCALE, _TAG_TIEPOINT, _TAG_TRANSFORM, _TAG_GEOKEYS, _TAG_NODATA = 33550, 33922, 34264, 34735, 42113
@@ -121,7 +121,7 @@ def geotiff_grid(path: str | os.PathLike[str]) -> tuple[float, float, float, flo
 
 
 def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELLS,
-                 band: int | None = None, rows: tuple[int, int] | None = None) -> Raster:
+                 band: int | None = None, rows: tuple[int, int] | None = None, float32: bool = False) -> Raster:
     """Read one band (``band``, 1-based; default 1) of a GeoTIFF as a north-up :class:`Raster`.
 
     Raises :class:`InputError` naming the file on any problem. The size declared in the
@@ -129,7 +129,8 @@ def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELL
     and of a band-interleaved file only the strips or tiles of the band are decoded.
     ``rows`` (first, end), in the north-up raster's rows: only those rows (a window of the whole
     width, georeferenced as such), decoding only the strips or tiles that hold them.
-    ``Raster.notes`` says what was noticed on the way.
+    ``Raster.notes`` says what was noticed on the way. ``float32``: a float32 file's heights are kept in
+    float32 (the same values in half the memory; any other type is read as float64).
     """
     path = os.fspath(path)
     if band is not None and (isinstance(band, bool) or not isinstance(band, (int, np.integer)) or band < 1):
@@ -153,7 +154,8 @@ def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELL
             dtype = np.dtype(page.dtype)
             nodata = _nodata(path, tags.get(_TAG_NODATA), dtype, notes)
             data = _read_band(path, page, band or 1, max_cells, notes, given=band is not None,
-                              fill=0 if nodata is None else nodata, rows=window)   # GDAL's empty-tile value
+                              fill=0 if nodata is None else nodata, rows=window,    # GDAL's empty-tile value
+                              float32=float32)
             mask = _mask(path, mask_page, tuple(page.shaped[2:4]), notes, window)
     except (InputError, SettingsError):
         raise
@@ -161,22 +163,30 @@ def read_geotiff(path: str | os.PathLike[str], max_cells: int = DEFAULT_MAX_CELL
         raise InputError(path, f"not a readable TIFF (truncated or damaged: {exc})") from None
     if page.compression in _LOSSY:
         notes.append(f"{tifffile.COMPRESSION(page.compression).name} compression is lossy: heights are approximate")
-    invalid = np.zeros(data.shape, dtype=bool)
-    if nodata is not None:
-        invalid = np.isnan(data) if math.isnan(nodata) else data == dtype.type(nodata)
-    if mask is not None:
-        invalid |= mask
-    values = data if data.dtype == np.float64 else data.astype(np.float64)
+    # Nodata and masked cells to NaN by bands of rows (compared in the file's type): no grid-sized masks.
+    values = data if data.dtype == np.float64 or (float32 and data.dtype == np.float32) else np.empty(data.shape)
+    n_inf = n_valid = 0
+    for band_rows in row_bands(data):
+        v = data[band_rows]
+        invalid = np.zeros(v.shape, dtype=bool)
+        if nodata is not None:
+            invalid = np.isnan(v) if math.isnan(nodata) else v == dtype.type(nodata)
+        if mask is not None:
+            invalid |= mask[band_rows]
+        out = v if values is data else values[band_rows]
+        if out is not v:                    # (a type float64 does not hold exactly: converted here)
+            out[...] = v
+        out[invalid] = np.nan
+        infinite = np.isinf(out)
+        n_inf += int(np.count_nonzero(infinite))
+        out[infinite] = np.nan
+        n_valid += int(np.count_nonzero(np.isfinite(out)))
     del data
-    values[invalid] = np.nan
-    del invalid
-    infinite = np.isinf(values)
-    if infinite.any():
+    if n_inf:
         if nodata is None:
-            raise InputError(path, f"{int(infinite.sum())} cells are infinite and no nodata value is declared")
-        notes.append(f"{int(infinite.sum())} infinite cells read as no data")
-        values[infinite] = np.nan
-    if rows is None and not np.isfinite(values).any():        # (a window may hold none)
+            raise InputError(path, f"{n_inf} cells are infinite and no nodata value is declared")
+        notes.append(f"{n_inf} infinite cells read as no data")
+    if rows is None and not n_valid:        # (a window may hold none)
         raise InputError(path, "raster has no valid cell (all nodata)")
     values, x0, y0, dx, dy = _north_up(values, gt, notes)
     crs = _crs(keys, notes)
@@ -344,9 +354,9 @@ def _file_rows(path: str, rows: tuple[int, int] | None, height: int, gt: tuple[f
 
 
 def _read_band(path: str, page: tifffile.TiffPage, band: int, max_cells: int, notes: list[str], given: bool,
-               fill: float, rows: tuple[int, int] | None = None) -> np.ndarray:
+               fill: float, rows: tuple[int, int] | None = None, float32: bool = False) -> np.ndarray:
     """Band ``band`` of ``page`` as (rows, cols) (only the file rows ``rows``: first, end), refused before
-    decoding when over ``max_cells``."""
+    decoding when over ``max_cells``; ``float32``: a float32 band is decoded as it is."""
     separate, depth, height, cols, contig = page.shaped
     first, end = rows if rows is not None else (0, height)
     check_cells(path, cols, end - first, max_cells, "raster")
@@ -367,9 +377,13 @@ def _read_band(path: str, page: tifffile.TiffPage, band: int, max_cells: int, no
     # bits): no second grid of the file's type. The fill is the file's type's value of it.
     kind = np.dtype(page.dtype)
     exact = kind.kind == "f" or (kind.kind in "iu" and kind.itemsize <= 4)
-    out = np.full((end - first, cols), np.asarray(fill).astype(kind).astype(np.float64) if exact else fill,
-                  dtype=np.float64 if exact else kind)
+    into = np.float32 if float32 and kind == np.float32 else np.float64 if exact else kind
+    out = np.full((end - first, cols), np.asarray(fill).astype(kind).astype(into) if exact else fill, dtype=into)
     return _segments(page, band, out, first)
+
+
+#: The file's bytes are read this many at a time (tifffile's default, 256 MB, is a survey's whole DSM file).
+READ_BYTES = 1 << 22
 
 
 def _segments(page: tifffile.TiffPage, band: int, out: np.ndarray, first: int = 0) -> np.ndarray:
@@ -405,11 +419,11 @@ def _segments(page: tifffile.TiffPage, band: int, out: np.ndarray, first: int = 
     fh = page.parent.filehandle
     workers = min(page.maxworkers, inner_threads(), len(wanted))
     if workers < 2:
-        for item in fh.read_segments(offsets, counts, indices=wanted, sort=True):
+        for item in fh.read_segments(offsets, counts, indices=wanted, sort=True, buffersize=READ_BYTES):
             decode(item)
         return out
     with ThreadPoolExecutor(workers) as pool:  # the codecs release the GIL; segments never overlap in ``out``
-        for chunk in fh.read_segments(offsets, counts, indices=wanted, sort=True, flat=False):
+        for chunk in fh.read_segments(offsets, counts, indices=wanted, sort=True, flat=False, buffersize=READ_BYTES):
             for _ in pool.map(decode, chunk):
                 pass
     return out
@@ -456,7 +470,7 @@ def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "fl
         nodata = raster.nodata if raster.nodata is not None else (-32768.0 if dtype == "int16" else -9999.0)
 
     def converted(rows: np.ndarray) -> np.ndarray:
-        got = rows + z_shift if z_shift else rows
+        got = np.add(rows, z_shift, dtype=np.float64) if z_shift else rows    # (the shift in float64, a band at a time)
         got = np.where(np.isfinite(got), got, nodata)
         return np.clip(np.rint(got), -32768, 32767).astype(np_type) if dtype == "int16" else got.astype(np_type)
 

@@ -93,7 +93,7 @@ def load_cameras(path: str | os.PathLike[str], photos: str | os.PathLike[str] | 
 
 def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np.ndarray | None = None,
              max_cells: int = DEFAULT_MAX_CELLS, band: int | None = None,
-             rows: tuple[int, int] | None = None) -> Raster:
+             rows: tuple[int, int] | None = None, float32: bool = False) -> Raster:
     """A GeoTIFF, ESRI ASCII grid, or point cloud (PLY / XYZ) rasterised by per-cell median.
 
     ``cell`` is the cell size for point clouds (default: from the point density, see
@@ -102,14 +102,17 @@ def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np
     ``origin`` (x0, y0, z0), when given, is subtracted: the raster comes back in the
     block's local frame. ``band`` (1-based) picks a GeoTIFF band (default 1; the other
     formats have one). ``rows`` (first, end): only those rows of the north-up raster (of a GeoTIFF only
-    they are decoded). What the reader noticed is in the raster's ``notes``.
+    they are decoded). What the reader noticed is in the raster's ``notes``. ``float32``: a float32
+    GeoTIFF's heights stay float32 (exactly the file's values, in half the memory) when no height is to be
+    subtracted (``origin``'s z is 0: a shift in float32 would round).
     """
     path = os.fspath(path)
     low = path.lower()
     if band not in (None, 1) and not low.endswith((".tif", ".tiff")):
         raise SettingsError(f"band {band!r} is for a GeoTIFF DSM; {os.path.basename(path)} has one band")
+    o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
     if low.endswith((".tif", ".tiff")):
-        raster = read_geotiff(path, max_cells, band=band, rows=rows)
+        raster = read_geotiff(path, max_cells, band=band, rows=rows, float32=float32 and not o[2])
         rows = None
     elif low.endswith(".asc"):
         raster = read_ascii_grid(path, max_cells)
@@ -126,7 +129,6 @@ def load_dsm(path: str | os.PathLike[str], cell: float | None = None, origin: np
         if not 0 <= r0 < r1 <= raster.shape[0]:
             raise SettingsError(f"rows {r0}:{r1} are not within the {raster.shape[0]} rows of {os.path.basename(path)}")
         raster = replace(raster, data=raster.data[r0:r1], y0=raster.y0 - r0 * raster.dy)
-    o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
     # Into the block's frame and tagged with its file: the raster just read is this function's own, so its
     # heights are shifted where they are (no second grid).
     data = raster.data
@@ -140,7 +142,7 @@ class DsmFile:
     it needs (the change between iterations), without its whole grid in memory. A window of at least
     :attr:`WINDOW_CELLS` cells is read and kept, so bands of rows sampled in order read the file once."""
 
-    WINDOW_CELLS = 1 << 22
+    WINDOW_CELLS = 1 << 20
 
     def __init__(self, path: str | os.PathLike[str], origin: np.ndarray | None = None) -> None:
         self.path = os.fspath(path)

@@ -111,7 +111,7 @@ class _Run:
         back, so fresh and resumed runs go on identically. Read when needed and let go after, so no
         step holds more than the DSMs it works on (a survey's DSM is hundreds of MB)."""
         release()
-        return _load_local(self.folder.dsm(k), self.block)
+        return load_dsm(self.folder.dsm(k), origin=self.block.origin, float32=True)    # (the file's float32)
 
     def finish_iteration(self, k: int, st: dict) -> None:
         """The iteration's statistics (a dict, with the accuracy when there is a reference) join the report."""
@@ -305,7 +305,7 @@ def _provisional(run: _Run, provisional_dsm: Raster | None) -> None:
                             executor=run.executor, spill_dir=_spill_dir(f, 0))
             dsm0 = res.raster
             source = {"source": "embedded matcher, original photos", **asdict(res.stats())}
-        if not dsm0.valid.any():
+        if not dsm0.valid_cells():
             raise InputError(dsm0.source or run.block.source, "the provisional DSM has no valid cell: "
                              "nothing was written; give --dsm, or check the photos and --z-range")
         check_overlap(dsm0, run.block, dsm0.source or f.dsm(0))
@@ -314,7 +314,7 @@ def _provisional(run: _Run, provisional_dsm: Raster | None) -> None:
             run.report["notes"].append(note)
         os.makedirs(f.iteration(0), exist_ok=True)
         _save_dsm(dsm0, run.block, f.dsm(0))
-        write_json(f.stats(0), {"iteration": 0, **source, "valid_share": float(dsm0.valid.mean()),
+        write_json(f.stats(0), {"iteration": 0, **source, "valid_share": dsm0.valid_cells() / dsm0.data.size,
                                 "seconds": round(time.perf_counter() - t0, 2),
                                 "z_range": list(z_range) if z_range else None})
         dsm0 = res = None           # let go of the grid: every step reads it back from disk
@@ -355,13 +355,13 @@ def _iteration(run: _Run, k: int, resume_with: Raster | None) -> IterationStats 
             _matched(run, k, warped, search, st)
         if new is None:
             return None
-    if not new.valid.any():
+    if not new.valid_cells():
         return f"iteration {k}'s DSM came out empty (no cell matched); nothing of it was kept"
     _save_dsm(new, run.block, f.dsm(k))
     release()                                   # (what the matching and the fusion let go of, before reading)
     # The last DSM read by windows as the change needs them: one grid in memory here, not two.
     st.change = surface_change(new, DsmFile(f.dsm(k - 1), run.block.origin), _level(run, new))
-    st.valid_share = float(new.valid.mean())
+    st.valid_share = new.valid_cells() / new.data.size
     st.seconds = round(time.perf_counter() - t0, 2)
     write_json(f.stats(k), st.to_dict())
     return st
@@ -386,7 +386,7 @@ def _matched(run: _Run, k: int, warped: Block, search: tuple[float, float], st: 
                     executor=run.executor, spill_dir=_spill_dir(run.folder, k))
     new, st.dsm = res.raster, asdict(res.stats())
     st.dsm_seconds = round(time.perf_counter() - t1, 2)
-    if new.valid.any() and s.relaxation != 1.0:
+    if new.valid_cells() and s.relaxation != 1.0:
         _save_dsm(res.raster, run.block, run.folder.matched_dsm(k))
         new = _relaxed(new, run.dsm(k - 1), _level(run, new), s.relaxation)
     return new
@@ -426,10 +426,10 @@ def _relaxed(new: Raster, prev: Raster, water_level: float | np.ndarray, omega: 
     the same fixed point in fewer iterations; the matched DSM is kept as dsm_matched.tif.
     """
     old = prev.sample_at(new)
-    wet = np.isfinite(old) & np.isfinite(new.data) & ((new.data < water_level) | (old < water_level))
-    data = new.data.copy()
-    data[wet] = old[wet] + omega * (new.data[wet] - old[wet])
-    return new.with_data(data)
+    data = new.data.astype(np.float64)          # (in float64, whatever type the DSM is held in)
+    wet = np.isfinite(old) & np.isfinite(data) & ((data < water_level) | (old < water_level))
+    data[wet] = old[wet] + omega * (data[wet] - old[wet])
+    return new.with_data(data, copy=False)
 
 
 def _widen(z_range: tuple[float, float], prev: Raster) -> tuple[float, float]:

@@ -18,9 +18,19 @@ from numpy.typing import ArrayLike, NDArray
 from .errors import SettingsError
 
 
+def as_heights(data: ArrayLike) -> NDArray:
+    """``data`` as a raster's heights: float32 and float64 arrays as they are, anything else as float64."""
+    a = np.asarray(data)
+    return a if a.dtype in (np.float32, np.float64) else a.astype(np.float64)
+
+
 @dataclass(frozen=True)
 class Raster:
-    """Heights (rows, cols) with NaN where there is no data, and a north-up georeference."""
+    """Heights (rows, cols) with NaN where there is no data, and a north-up georeference.
+
+    The heights are float64, or float32 where they are given so (:func:`as_heights`): a survey's DSM as its
+    files hold it (a DSM of this package is written in float32), in half the memory. Every computation
+    on them is in float64 (:func:`bilinear` samples in float64); only what is stored keeps the type."""
 
     data: NDArray[np.float64]
     x0: float
@@ -35,7 +45,7 @@ class Raster:
     copy: InitVar[bool] = True
 
     def __post_init__(self, copy: bool = True) -> None:
-        data = np.asarray(self.data, dtype=np.float64)
+        data = as_heights(self.data)
         if data.ndim != 2 or data.size == 0:
             raise SettingsError(f"raster must be a non-empty 2-D array, got shape {data.shape}")
         if not (self.dx > 0 and self.dy > 0 and np.isfinite(self.dx) and np.isfinite(self.dy)):
@@ -44,9 +54,11 @@ class Raster:
             raise SettingsError("raster origin is not finite")
         if copy or data is not self.data or not data.flags.writeable or not data.flags.c_contiguous:
             data = data.copy()
-        data[~np.isfinite(data)] = np.nan
-        if self.nodata is not None:
-            data[data == self.nodata] = np.nan
+        for rows in row_bands(data):            # (by bands: no grid-sized masks on a survey's DSM)
+            v = data[rows]
+            v[~np.isfinite(v)] = np.nan
+            if self.nodata is not None:
+                v[v == self.nodata] = np.nan
         object.__setattr__(self, "data", data)
         object.__setattr__(self, "notes", tuple(self.notes))
         for name in ("x0", "y0", "dx", "dy"):
@@ -70,6 +82,10 @@ class Raster:
     @property
     def valid(self) -> NDArray[np.bool_]:
         return np.isfinite(self.data)
+
+    def valid_cells(self) -> int:
+        """How many cells hold a height (counted by bands of rows: no grid-sized mask)."""
+        return finite_count(self.data)
 
     def x_centres(self) -> NDArray[np.float64]:
         return self.x0 + (np.arange(self.shape[1]) + 0.5) * self.dx
@@ -103,7 +119,9 @@ class Raster:
 
     def digest(self) -> str:
         """A digest of the values and the georeference: what a resumed step compares."""
-        h = hashlib.sha256(memoryview(np.ascontiguousarray(self.data, dtype=np.float64)).cast("B"))   # no copy
+        h = hashlib.sha256()
+        for rows in row_bands(self.data):       # the float64 values, a band at a time (no copy of the grid)
+            h.update(memoryview(np.ascontiguousarray(self.data[rows], dtype=np.float64)).cast("B"))
         h.update(np.array([self.x0, self.y0, self.dx, self.dy], dtype=np.float64).tobytes())
         return h.hexdigest()[:32]
 
@@ -113,10 +131,9 @@ class Raster:
         By bands of rows (about 260 000 cells each): the temporaries stay small on any grid."""
         xs, ys = other.x_centres(), other.y_centres()
         out = np.empty(other.shape)
-        band = max(1, (1 << 18) // max(1, len(xs)))
-        for r in range(0, len(ys), band):
-            gx, gy = np.meshgrid(xs, ys[r:r + band])
-            out[r:r + band] = self.sample(gx, gy)
+        for rows in row_bands(out, 1 << 18):
+            gx, gy = np.meshgrid(xs, ys[rows])
+            out[rows] = self.sample(gx, gy)
         return out
 
     def sample_nearest(self, x: ArrayLike, y: ArrayLike) -> NDArray[np.float64]:
@@ -130,14 +147,15 @@ class Raster:
 
     def shifted(self, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0) -> "Raster":
         """The same raster moved by (dx, dy, dz): e.g. into or out of a block's local frame."""
-        return replace(self, data=self.data + dz, x0=self.x0 + dx, y0=self.y0 + dy, copy=False)
+        return replace(self, data=np.add(self.data, dz, dtype=np.float64), x0=self.x0 + dx, y0=self.y0 + dy,
+                       copy=False)          # (float64: a float32 raster's heights shifted without rounding)
 
     def with_data(self, data: ArrayLike, copy: bool = True) -> "Raster":
         """Other values on the same grid (a derived raster: it no longer comes from the file, nor its notes).
 
-        ``copy=False``: ``data`` (float64) becomes the raster's own, not copied (a grid-sized array less
-        on a survey's DSM); the caller must not write to it afterwards."""
-        data = np.asarray(data, dtype=np.float64)
+        ``copy=False``: ``data`` (float64, or float32: kept so) becomes the raster's own, not copied (a
+        grid-sized array less on a survey's DSM); the caller must not write to it afterwards."""
+        data = as_heights(data)
         if data.shape != self.shape:
             raise SettingsError(f"new raster data has shape {data.shape}, expected {self.shape}")
         return replace(self, data=data, source=None, notes=(), copy=copy)
@@ -145,6 +163,22 @@ class Raster:
     @classmethod
     def empty(cls, xmin: float, ymax: float, cols: int, rows: int, cell: float, crs: str | None = None) -> "Raster":
         return cls(np.full((rows, cols), np.nan), xmin, ymax, cell, cell, crs, copy=False)
+
+
+#: Cells of a band of rows in the grid-wide passes below (8 MB of float64): their temporaries stay small.
+BAND_CELLS = 1 << 20
+
+
+def row_bands(data: NDArray, cells: int | None = None) -> list[slice]:
+    """Slices of whole rows of ``data`` (2-D), about ``cells`` (default :data:`BAND_CELLS`) cells each (one
+    row at least)."""
+    step = max(1, (BAND_CELLS if cells is None else cells) // max(1, data.shape[1] if data.ndim > 1 else 1))
+    return [slice(r, r + step) for r in range(0, data.shape[0], step)]
+
+
+def finite_count(data: NDArray[np.float64]) -> int:
+    """How many values of a 2-D array are finite, by bands of rows."""
+    return sum(int(np.count_nonzero(np.isfinite(data[rows]))) for rows in row_bands(data))
 
 
 def bilinear(data: NDArray[np.float64], col: NDArray[np.float64], row: NDArray[np.float64],
@@ -165,10 +199,11 @@ def bilinear(data: NDArray[np.float64], col: NDArray[np.float64], row: NDArray[n
     i00 = r0 * cols + c0
     step_c = 1 if cols > 1 else 0
     step_r = cols if rows > 1 else 0
-    v00 = flat.take(i00)
-    v01 = flat.take(i00 + step_c)
-    v10 = flat.take(i00 + step_r)
-    v11 = flat.take(i00 + step_r + step_c)
+    # (in float64 whatever the grid's type: float32 heights are sampled as the same values in float64 would be)
+    v00 = flat.take(i00).astype(np.float64, copy=False)
+    v01 = flat.take(i00 + step_c).astype(np.float64, copy=False)
+    v10 = flat.take(i00 + step_r).astype(np.float64, copy=False)
+    v11 = flat.take(i00 + step_r + step_c).astype(np.float64, copy=False)
     top = v00 + (v01 - v00) * fc
     bottom = v10 + (v11 - v10) * fc
     out = top + (bottom - top) * fr
@@ -224,7 +259,7 @@ def key_halves(keys: NDArray[np.uint64]) -> tuple[NDArray[np.uint32], NDArray[np
 
 
 #: The ring fill takes its cells from the distances a group of rings at a time, about this many cells a group.
-RING_GROUP_CELLS = 1 << 21
+RING_GROUP_CELLS = 1 << 20
 #: The 8 neighbours of a cell, as (row, column) steps.
 _NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
 
@@ -233,13 +268,13 @@ def _grow_rings(data: NDArray[np.float64], rounds: int | None) -> None:
     """:func:`grow_into` where every nodata cell is to be filled: the round that fills a cell is its
     chessboard distance to the valid cells (one distance transform), and each ring is filled from the
     rings before it, touching only its own cells (the loop filters the whole grid once a round)."""
-    if not np.isfinite(data).any():
+    if finite_count(data) in (0, data.size):    # nothing to fill from, or nothing to fill
         return
     if data.size >= 1 << 32:                    # (cells are numbered in 32 bits below)
         grow_by_rounds(data, ~np.isfinite(data), rounds)
         return
     h, w = data.shape
-    dist = cv2.distanceTransform((~np.isfinite(data)).view(np.uint8), cv2.DIST_C, 3).ravel()
+    dist = chessboard_distance(data, rounds).ravel()
     # The cells to fill (distance 1 up to ``rounds``; the valid ones are at 0), ring by ring, each ring's
     # cells in order: taken from the distances a group of rings at a time (about RING_GROUP_CELLS cells a
     # group, as sorted keys: the ring in the high half, the cell in the low), a slice of the grid at a
@@ -293,13 +328,42 @@ def _grow_rings(data: NDArray[np.float64], rounds: int | None) -> None:
                 r, c = at // w, at % w
                 rr, cc = r[:, None] + dr[None, :], c[:, None] + dc[None, :]
                 inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-                near = np.where(inside, flat[np.where(inside, rr * w + cc, 0)], np.nan)
+                near = np.where(inside, flat[np.where(inside, rr * w + cc, 0)].astype(np.float64), np.nan)
                 ok = np.isfinite(near)
                 vals[c0 - a:c0 - a + len(at)] = np.where(ok, near, 0.0).sum(axis=1) / ok.sum(axis=1)
             flat[cells[a:b].astype(np.int64)] = vals
         first = last
     if work is not data:
         data[...] = work
+
+
+def chessboard_distance(data: NDArray[np.float64], limit: int | None = None) -> NDArray:
+    """Each cell's chessboard distance to the nearest finite cell of ``data`` (0 on them), as
+    ``cv2.distanceTransform(..., DIST_C, 3)`` gives it on the whole grid (float32); with ``limit``, the
+    distances past it come out as ``limit + 1`` (uint16).
+
+    With a ``limit``, by tiles, each read with a margin of ``limit`` cells: a distance up to the limit is
+    found inside the margin, so it is exact, in the memory of a tile (OpenCV's transform holds an int32
+    copy of its input beside the float32 result: on a survey's DSM that is a grid's worth more)."""
+    h, w = data.shape
+    if limit is None or limit + 1 >= np.iinfo(np.uint16).max:
+        return cv2.distanceTransform((~np.isfinite(data)).view(np.uint8), cv2.DIST_C, 3)
+    limit = max(0, int(limit))
+    out = np.empty((h, w), np.uint16)
+    tile = max(1024, limit)                     # (with margins of ``limit``: a window of at most (3 tile)² cells)
+    for r0 in range(0, h, tile):
+        for c0 in range(0, w, tile):
+            r1, c1 = min(h, r0 + tile), min(w, c0 + tile)
+            a0, b0, a1, b1 = max(0, r0 - limit), max(0, c0 - limit), min(h, r1 + limit), min(w, c1 + limit)
+            hole = np.isfinite(data[a0:a1, b0:b1])
+            np.logical_not(hole, out=hole)
+            d = cv2.distanceTransform(hole.view(np.uint8), cv2.DIST_C, 3)
+            del hole
+            d = d[r0 - a0:r1 - a0, c0 - b0:c1 - b0]
+            np.minimum(d, limit + 1, out=d)
+            out[r0:r1, c0:c1] = d
+            del d
+    return out
 
 
 def extended(raster: Raster, cells: int, in_place: bool = False) -> Raster:
@@ -311,8 +375,7 @@ def extended(raster: Raster, cells: int, in_place: bool = False) -> Raster:
     filled (for a caller that lets go of it; no second grid).
     """
     data = raster.data if in_place else raster.data.copy()
-    if not np.isfinite(data).all():             # every nodata cell to fill: ring by ring (grow_into's way)
-        _grow_rings(data, cells)
+    _grow_rings(data, cells)                    # every nodata cell to fill: ring by ring (grow_into's way)
     return raster.with_data(data, copy=False)
 
 
@@ -333,10 +396,9 @@ def nan_percentiles(data: NDArray[np.float64], q: tuple[float, float], bins: int
     lo, hi = nan_range(data)
     if not lo < hi:                                     # one height (or none)
         return lo, lo
-    band = max(1, (1 << 20) // max(1, data.shape[1]))
     counts = np.zeros(bins, np.int64)
-    for r in range(0, data.shape[0], band):
-        v = data[r:r + band]
+    for rows in row_bands(data):
+        v = data[rows].astype(np.float64, copy=False)              # (a float32 grid binned as float64)
         counts += np.histogram(v[np.isfinite(v)], bins=bins, range=(lo, hi))[0]
     cum = np.cumsum(counts)
     pos = [(int(cum[-1]) - 1) * p / 100.0 for p in q]
@@ -347,8 +409,8 @@ def nan_percentiles(data: NDArray[np.float64], q: tuple[float, float], bins: int
     edges = np.linspace(lo, hi, bins + 1)
     chosen = sorted(set(wanted.values()))
     found: dict[int, list] = {b: [] for b in chosen}
-    for r in range(0, data.shape[0], band):
-        v = data[r:r + band]
+    for rows in row_bands(data):
+        v = data[rows].astype(np.float64, copy=False)
         for b in chosen:
             upper = (v <= edges[b + 1]) if b == bins - 1 else (v < edges[b + 1])
             found[b].append(v[(v >= edges[b]) & upper])

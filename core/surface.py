@@ -430,6 +430,6 @@ def _raster_surface(path: str, origin: NDArray[np.float64], max_cells: int | Non
     from .loaders import load_dsm
 
     raster = load_dsm(path, origin=origin, max_cells=DEFAULT_MAX_CELLS if max_cells is None else max_cells)
-    if not raster.valid.any():
+    if not raster.valid_cells():
         raise InputError(path, "the water surface raster has no valid cell")
     return RasterWaterSurface(raster)
