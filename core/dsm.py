@@ -14,6 +14,7 @@ import time
 from collections import OrderedDict, deque
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from itertools import repeat
 
 import cv2
 import numpy as np
@@ -34,7 +35,7 @@ from .progress import CancelCheck, Progress
 from .raster import Raster, grow_into, nan_range
 from .stats import DsmStats
 from .surface import Surface, WaterSurface
-from .threads import budget, cpu_count, in_order, share_of
+from .threads import budget, cpu_count, in_order, inner_threads, share_of
 
 
 @dataclass
@@ -52,8 +53,19 @@ class DsmResult:
                         dict(self.glint_share))
 
 
+def _sift_features(path: str, camera) -> tuple[NDArray[np.float64], NDArray[np.float32] | None]:
+    """SIFT features of a photo (at most 1600 pixels a side): (COLMAP pixel positions, descriptors)."""
+    gray = read_gray(path, camera)
+    scale = min(1.0, 1600.0 / max(gray.shape))
+    small = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else gray
+    kp, desc = cv2.SIFT_create(nfeatures=3000).detectAndCompute(small, None)
+    xy = np.array([p.pt for p in kp], dtype=np.float64).reshape(-1, 2)
+    return (xy + 0.5) / scale, desc         # OpenCV pixels of the small image → COLMAP
+
+
 def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float, float] = (1.0, 99.0)) -> tuple[float, float]:
-    """Ground height range of the block from SIFT matches between nearby photos (straight rays)."""
+    """Ground height range of the block from SIFT matches between nearby photos (straight rays). The photos'
+    features are found one at a time (OpenCV's SIFT on a photo of 1600 x 1067 pixels takes ~375 MB)."""
     ims = block.images
     centres = block.centres
     pairs = []
@@ -63,18 +75,9 @@ def estimate_z_range(block: Block, max_pairs: int = 3, percentiles: tuple[float,
         j = int(np.argmin(d))
         pairs.append((min(i, j), max(i, j)))
     pairs = sorted(set(pairs), key=lambda p: p[0])[:: max(1, len(set(pairs)) // max_pairs)][:max_pairs]
-    sift = cv2.SIFT_create(nfeatures=3000)
     z = []
     for i, j in pairs:
-        feats = []
-        for k in (i, j):
-            im = ims[k]
-            gray = read_gray(im.path, block.camera_of(im))
-            scale = min(1.0, 1600.0 / max(gray.shape))
-            small = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) if scale < 1 else gray
-            kp, desc = sift.detectAndCompute(small, None)
-            xy = np.array([p.pt for p in kp], dtype=np.float64).reshape(-1, 2)
-            feats.append(((xy + 0.5) / scale, desc))     # OpenCV pixels of the small image → COLMAP
+        feats = [_sift_features(ims[k].path, block.camera_of(ims[k])) for k in (i, j)]
         if feats[0][1] is None or feats[1][1] is None or len(feats[0][1]) < 8 or len(feats[1][1]) < 8:
             continue
         matches = cv2.BFMatcher(cv2.NORM_L2).knnMatch(feats[0][1], feats[1][1], k=2)
@@ -112,11 +115,12 @@ def dsm_grid(block: Block, z_range: tuple[float, float], cell: float) -> "GridGe
     return GridGeometry(float(xmin), float(ymax), float(cell), float(cell), (rows, cols), block.crs)
 
 
-def _grid_keys(points: NDArray[np.float64], grid: "GridGeometry") -> tuple[NDArray[np.uint32], NDArray[np.bool_]]:
-    """The fusion's keys (:func:`~.fusion.tile_keys`) of the cells the points fall in, and which points fall
+def _grid_keys(x: NDArray[np.float64], y: NDArray[np.float64],
+               grid: "GridGeometry") -> tuple[NDArray[np.uint32], NDArray[np.bool_]]:
+    """The fusion's keys (:func:`~.fusion.tile_keys`) of the cells points (x, y) fall in, and which points fall
     in the grid at all."""
-    col = np.floor((points[:, 0] - grid.x0) / grid.dx)
-    row = np.floor((grid.y0 - points[:, 1]) / grid.dy)
+    col = np.floor((x - grid.x0) / grid.dx)
+    row = np.floor((grid.y0 - y) / grid.dy)
     rows, cols = grid.shape
     ok = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)        # (whole numbers: as integers compare)
     return tile_keys(row[ok], col[ok], grid.shape), ok
@@ -134,11 +138,18 @@ def _local_median(data: NDArray[np.float64], scale: int, base: float | None = No
         return data.copy()
     if base is None:
         base = float(np.median(data[valid]))
-    x = np.where(valid, data - base, 0.0)
-    w = cv2.boxFilter(valid.astype(np.float64), -1, (5, 5), normalize=False)
+    # (Work arrays reused in place: a region's cleaning is the peak of a survey's fusion.)
+    x = data - base
+    x[~valid] = 0.0
+    w = cv2.boxFilter(valid.astype(np.float32), -1, (5, 5), normalize=False)     # counts: exact in float32
     m = cv2.boxFilter(x, -1, (5, 5), normalize=False)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        filled = np.where(valid, x, np.where(w > 0, m / w, 0.0)).astype(np.float32)
+    some = w > 0
+    np.divide(m, w, out=m, where=some)                  # the neighbours' mean (float64: w is upcast exactly)
+    m[~some] = 0.0                                      # (no neighbour: 0, not a running sum's residue)
+    np.copyto(m, x, where=valid)
+    del x, w, some
+    filled = m.astype(np.float32)
+    del m
     h, wd = data.shape
     if scale > 1:
         # Padded to whole coarse cells (the edge repeated): each coarse cell is exactly scale x scale cells,
@@ -149,7 +160,9 @@ def _local_median(data: NDArray[np.float64], scale: int, base: float | None = No
         med = cv2.resize(cv2.medianBlur(small, 5), (wd + pw, h + ph), interpolation=cv2.INTER_LINEAR)[:h, :wd]
     else:
         med = cv2.medianBlur(filled, 5)
-    return med.astype(np.float64) + base
+    out = med.astype(np.float64)
+    out += base
+    return out
 
 
 #: clean_and_fill works on tiles of this many cells a side, each read with a margin of ``CLEAN_HALO`` cells
@@ -162,7 +175,8 @@ CLEAN_MAX_REGION = 4_000_000
 
 def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int = 64,
                    min_island_cells: int = 100, tile: int = CLEAN_TILE,
-                   max_region: int = CLEAN_MAX_REGION, in_place: bool = False) -> tuple[NDArray[np.float64], int, int]:
+                   max_region: int = CLEAN_MAX_REGION, in_place: bool = False,
+                   threads: int | None = None) -> tuple[NDArray[np.float64], int, int]:
     """Drop outliers and islands, fill small holes; returns (data, cells dropped, cells filled). ``data``
     float64 or float32 (a DSM as its file holds it): the result is of its type, computed in float64.
 
@@ -177,7 +191,8 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     so it is neither), and the heights are taken against one reference height of the whole grid (the
     middle of its range), so a tile's cells come out as the whole grid's would, in memory of one tile.
     ``in_place``: the result is written into ``data`` itself (a row of tiles is held back until the
-    next row has read its margin), so cleaning a survey's grid needs no second grid.
+    next row has read its margin), so cleaning a survey's grid needs no second grid. ``threads`` (default
+    :func:`~.threads.inner_threads`): the tiles of a row are cleaned that many at a time (the same result).
     """
     # A patch reaching the margin's outer edge is at least the margin wide; past the filters' reach
     # (16 cells) that is more cells than an island or a hole may have.
@@ -191,29 +206,44 @@ def clean_and_fill(data: NDArray[np.float64], cell: float, max_hole_cells: int =
     n_bad = n_fill = 0
     step = max(2, int(tile) // 2 * 2)            # even offsets: the half-resolution median keeps its phase
     held: deque = deque()                        # (first row, rows): results not yet written into ``data``
-    for r0 in range(0, h, step):
-        r1 = min(h, r0 + step)
-        band = np.empty((r1 - r0, w), dtype=data.dtype)
-        for c0 in range(0, w, step):
-            c1 = min(w, c0 + step)
-            a0, b0 = max(0, r0 - halo) // 2 * 2, max(0, c0 - halo) // 2 * 2
-            a1, b1 = min(h, r1 + halo), min(w, c1 + halo)
-            got, bad, fill = _clean_region(data[a0:a1, b0:b1], cell, max_hole_cells, min_island_cells, base)
-            core = (slice(r0 - a0, r1 - a0), slice(c0 - b0, c1 - b0))
-            band[:, c0:c1] = got[core]
-            n_bad += int(bad[core].sum())
-            n_fill += int(fill[core].sum())
-        held.append((r0, band))
-        del band                                 # (held only there: let go of once written, before the next)
-        # Rows the next row of tiles no longer reads (its margin starts ``halo`` rows above it) are final.
-        upto = h if r1 >= h else max(0, r1 - halo) // 2 * 2
-        while held and held[0][0] < upto:
-            a, rows = held.popleft()
-            n = min(len(rows), upto - a)
-            out[a:a + n] = rows[:n]
-            if n < len(rows):                  # the rows the next margin still reads: held on
-                held.appendleft((a + n, rows[n:].copy()))
-                break
+    n_threads = max(1, min(int(threads or inner_threads()), -(-w // step)))
+    pool = ThreadPoolExecutor(max_workers=n_threads) if n_threads > 1 else None
+
+    def one_tile(r0: int, r1: int, c0: int, band: NDArray) -> tuple[int, int]:
+        """The tile at (r0, c0) cleaned with its margin, its cells into ``band`` (its own columns of it)."""
+        c1 = min(w, c0 + step)
+        a0, b0 = max(0, r0 - halo) // 2 * 2, max(0, c0 - halo) // 2 * 2
+        a1, b1 = min(h, r1 + halo), min(w, c1 + halo)
+        got, bad, fill = _clean_region(data[a0:a1, b0:b1], cell, max_hole_cells, min_island_cells, base)
+        core = (slice(r0 - a0, r1 - a0), slice(c0 - b0, c1 - b0))
+        band[:, c0:c1] = got[core]
+        return int(bad[core].sum()), int(fill[core].sum())
+
+    try:
+        for r0 in range(0, h, step):
+            r1 = min(h, r0 + step)
+            band = np.empty((r1 - r0, w), dtype=data.dtype)
+            # The tiles of a row read only cells no result has been written into yet (see below).
+            starts = range(0, w, step)
+            args = (repeat(r0), repeat(r1), starts, repeat(band))
+            counts = pool.map(one_tile, *args) if pool is not None else map(one_tile, *args)
+            for bad, fill in counts:
+                n_bad += bad
+                n_fill += fill
+            held.append((r0, band))
+            del band                             # (held only there: let go of once written, before the next)
+            # Rows the next row of tiles no longer reads (its margin starts ``halo`` rows above it) are final.
+            upto = h if r1 >= h else max(0, r1 - halo) // 2 * 2
+            while held and held[0][0] < upto:
+                a, rows = held.popleft()
+                n = min(len(rows), upto - a)
+                out[a:a + n] = rows[:n]
+                if n < len(rows):              # the rows the next margin still reads: held on
+                    held.appendleft((a + n, rows[n:].copy()))
+                    break
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True)
     while held:
         a, rows = held.popleft()
         out[a:a + len(rows)] = rows
@@ -226,11 +256,13 @@ def _clean_region(data: NDArray[np.float64], cell: float, max_hole_cells: int, m
     out = data.astype(np.float64)
     bad = np.zeros(out.shape, dtype=bool)
     for scale, limit in ((1, 4.0 * cell), (2, 8.0 * cell)):
-        med = _local_median(out, scale, base)
-        worse = np.isfinite(out) & (np.abs(out - med) > limit)
+        dev = _local_median(out, scale, base)
+        np.subtract(out, dev, out=dev)
+        np.abs(dev, out=dev)
+        worse = dev > limit                             # (False where ``out`` is NaN)
+        del dev
         out[worse] = np.nan
         bad |= worse
-    del med
     n, labels, stats, _ = cv2.connectedComponentsWithStats(np.isfinite(out).astype(np.uint8), connectivity=8)
     island = (stats[:, cv2.CC_STAT_AREA] < min_island_cells)
     island[0] = False                                   # label 0: the nodata cells
@@ -327,7 +359,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
         # cleaning computes in float64 and rounds once).
         data = spill.medians(executor if spill_dir is not None else None, threads=n_threads, dtype=np.float32)
     release()                           # (the tiles' work, before the cleaning's)
-    data, n_out, n_fill = clean_and_fill(data, 0.5 * (geom.dx + geom.dy), in_place=True)
+    data, n_out, n_fill = clean_and_fill(data, 0.5 * (geom.dx + geom.dy), in_place=True, threads=n_threads)
     release()
     notes = [f"{n_out} outlier cells dropped, {n_fill} hole cells filled"]
     shares = {block.images[k].name: v for k, v in sorted(gray.glint_share.items())}
@@ -386,12 +418,14 @@ def _pair_cells(cam_l, pose_l, cam_r, pose_r, depth: tuple[float, float], scale:
     disp = match_pair(grey_left(), grey_right(), rect, depth, settings)
     keys, heights = [], []
     n = 0
-    for pts in disparity_points(rect, disp, surface, ior):       # a chunk of points at a time
-        pts = pts[(pts[:, 2] >= search[0]) & (pts[:, 2] <= search[1])]
-        n += len(pts)
-        k, ok = _grid_keys(pts, grid)
+    for pts in disparity_points(rect, disp, surface, ior):       # a chunk of points at a time: X, Y, Z rows
+        inside = (pts[2] >= search[0]) & (pts[2] <= search[1])
+        if not inside.all():
+            pts = pts[:, inside]
+        n += pts.shape[1]
+        k, ok = _grid_keys(pts[0], pts[1], grid)
         keys.append(k)
-        heights.append(pts[ok, 2].astype(np.float32))      # the heights as the fusion keeps them (float32)
+        heights.append(pts[2][ok].astype(np.float32))      # the heights as the fusion keeps them (float32)
     del disp
     if not keys:                        # (no pixel matched)
         return np.zeros(0, np.uint32), np.zeros(0, np.float32), 0

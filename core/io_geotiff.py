@@ -417,7 +417,9 @@ def _segments(page: tifffile.TiffPage, band: int, out: np.ndarray, first: int = 
                 out[a - first:b - first, x:x + block.shape[1]] = block[a - y:b - y]
 
     fh = page.parent.filehandle
-    workers = min(page.maxworkers, inner_threads(), len(wanted))
+    # tifffile's own hint is 0 where threads do not pay (small or contiguous segments); its count is half
+    # the machine's cores at most (one on two), where the run's share of threads is what counts here.
+    workers = min(inner_threads(), len(wanted)) if page.maxworkers else 1
     if workers < 2:
         for item in fh.read_segments(offsets, counts, indices=wanted, sort=True, buffersize=READ_BYTES):
             decode(item)
@@ -504,4 +506,5 @@ def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "fl
                     for c in range(0, cols, _TILE):
                         yield np.ascontiguousarray(band[:, c:c + _TILE])
             tifffile.imwrite(tmp, tiles(), shape=(rows, cols), dtype=np_type, tile=(_TILE, _TILE),
-                             compression="zlib", extratags=extratags, metadata=None)
+                             compression="zlib", extratags=extratags, metadata=None,
+                             maxworkers=inner_threads())      # (tifffile's default: half the cores)

@@ -293,7 +293,7 @@ def triangulate_disparity(rect: Rectification, disp: NDArray[np.float32], surfac
                           n_water: float | None = None, stride: int = 1) -> NDArray[np.float64]:
     """3D points (N, 3) of every matched left pixel; refracted rays when a surface and index are given."""
     parts = list(disparity_points(rect, disp, surface, n_water, stride))
-    return np.concatenate(parts) if parts else np.zeros((0, 3))
+    return np.ascontiguousarray(np.concatenate(parts, axis=1).T) if parts else np.zeros((0, 3))
 
 
 #: Matched pixels are triangulated this many at a time (bounded memory: (chunk, 2, 3, 3) refracted systems).
@@ -303,7 +303,8 @@ TRIANGULATE_CHUNK = 200_000
 def disparity_points(rect: Rectification, disp: NDArray[np.float32], surface: WaterSurface | None = None,
                      n_water: float | None = None, stride: int = 1) -> Iterator[NDArray[np.float64]]:
     """:func:`triangulate_disparity` by chunks of :data:`TRIANGULATE_CHUNK` matched pixels (in row-major
-    order): the same points, never more than one chunk's worth of work arrays at once."""
+    order), each as the rows X, Y, Z (3, N) of its points: the same points, never more than one chunk's worth
+    of work arrays at once."""
     rows, cols = np.nonzero(np.isfinite(disp[::stride, ::stride]))
     if stride != 1:
         rows, cols = rows * stride, cols * stride
@@ -312,25 +313,39 @@ def disparity_points(rect: Rectification, disp: NDArray[np.float32], surface: Wa
         yield _pixel_points(rect, r, c, disp[r, c].astype(np.float64), surface, n_water)
 
 
+def pixel_directions(rect: Rectification, which: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The world direction of rectified pixel (col, row) of photo ``which`` (0 left, 1 right), as
+    :meth:`Rectification.rays` gives it, split into a column part (3, width) and a row part (3, height):
+    the direction is ``cols[:, col] + rows[:, row]`` (a rotation of (u, v, 1) is linear in u and v)."""
+    w, h = rect.size
+    rot = rect.rotation
+    by_col = rot[:, 0:1] * ((np.arange(w) - rect.cx[which]) / rect.focal)[None, :] + rot[:, 2:3]
+    by_row = rot[:, 1:2] * ((np.arange(h) - rect.cy) / rect.focal)[None, :]
+    return by_col, by_row
+
+
 def _pixel_points(rect: Rectification, rows: NDArray[np.intp], cols: NDArray[np.intp], d: NDArray[np.float64],
                   surface: WaterSurface | None, n_water: float | None) -> NDArray[np.float64]:
-    """The 3D points of left pixels (rows, cols) matched at disparities ``d`` (unmatched ones left out)."""
-    c_l = cols.astype(np.float64)
-    r = rows.astype(np.float64)
+    """The 3D points, as rows X, Y, Z (3, N), of left pixels (rows, cols) matched at disparities ``d``
+    (unmatched ones left out)."""
     if surface is None or n_water is None:
         with np.errstate(divide="ignore", invalid="ignore"):
             depth = rect.baseline * rect.focal / (d + (rect.cx[1] - rect.cx[0]))    # u_left − u_right = that / f
         ok = np.isfinite(depth) & (depth > 0)
-        depth = depth[ok]
-        u1 = (c_l[ok] - rect.cx[0]) * (depth / rect.focal)                         # rectified X, Y, Z = depth
-        v1 = (r[ok] - rect.cy) * (depth / rect.focal)
-        out = np.empty((depth.size, 3))
-        for i in range(3):                      # world = centre + R · (X, Y, Z), one axis at a time
-            rot = rect.rotation[i]
-            out[:, i] = rect.centres[0][i] + u1 * rot[0] + v1 * rot[1] + depth * rot[2]
+        if not ok.all():
+            depth, rows, cols = depth[ok], rows[ok], cols[ok]
+        # world = centre + depth · R · ((u − cx) / f, (v − cy) / f, 1), by tables of the columns and rows.
+        by_col, by_row = pixel_directions(rect, 0)
+        out = np.empty((3, depth.size))
+        for i in range(3):
+            np.add(by_col[i][cols], by_row[i][rows], out=out[i])
+            out[i] *= depth
+            out[i] += rect.centres[0][i]
         return out
+    c_l = cols.astype(np.float64)
+    r = rows.astype(np.float64)
     c_r = c_l - d
     dirs = np.stack([rect.rays(c_l, r, 0), rect.rays(c_r, r, 1)], axis=1)
     centres = np.broadcast_to(np.stack(rect.centres)[None], dirs.shape)
     pts = triangulate(centres, dirs, surface, n_water).points
-    return pts[np.all(np.isfinite(pts), axis=1)]
+    return np.ascontiguousarray(pts[np.all(np.isfinite(pts), axis=1)].T)

@@ -149,10 +149,11 @@ def test_clean_and_fill_by_tiles_equals_the_whole_grid():
         # In place (the grid's own cells rewritten while later tiles still read their margins from it):
         # the same, with tiles smaller than the margin too (several rows of tiles held back at once).
         for tile in (64, 128, 512, 1 << 20):
-            mine = z.copy()
-            got, bad, fill = clean_and_fill(mine, 0.1, tile=tile, max_region=0, in_place=True)
-            assert got is mine and (bad, fill) == (bad_w, fill_w), tile
-            assert np.array_equal(got, whole, equal_nan=True), tile
+            for threads in (1, 3):          # a row's tiles cleaned one at a time, or three at once
+                mine = z.copy()
+                got, bad, fill = clean_and_fill(mine, 0.1, tile=tile, max_region=0, in_place=True, threads=threads)
+                assert got is mine and (bad, fill) == (bad_w, fill_w), (tile, threads)
+                assert np.array_equal(got, whole, equal_nan=True), (tile, threads)
 
 
 def test_medians_by_cell_are_group_medians_to_the_bit():
@@ -229,3 +230,35 @@ def test_a_pair_with_no_match_gives_no_cells():
                               search, None, None, dsm_grid(block, (lo, hi), 0.5), MatchSettings(),
                               lambda: black, lambda: black)
     assert cells.dtype == np.uint32 and cells.size == 0 and z.size == 0 and n == 0
+
+
+def test_local_median_in_place_equals_its_definition():
+    """The cleaning's local median, whose work arrays are reused in place, against the plain formula:
+    NaN cells given their valid 5x5 neighbours' mean (0 without any), a 5x5 median at 1x or 2x coarser."""
+    import cv2
+
+    from bathywarp.core.dsm import _local_median
+
+    def reference(data, scale, base):
+        valid = np.isfinite(data)
+        x = np.where(valid, data - base, 0.0)
+        w = cv2.boxFilter(valid.astype(np.float64), -1, (5, 5), normalize=False)
+        m = cv2.boxFilter(x, -1, (5, 5), normalize=False)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            filled = np.where(valid, x, np.where(w > 0, m / w, 0.0)).astype(np.float32)
+        h, wd = data.shape
+        if scale == 1:
+            return cv2.medianBlur(filled, 5).astype(np.float64) + base
+        ph, pw = -h % scale, -wd % scale
+        padded = cv2.copyMakeBorder(filled, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
+        small = cv2.resize(padded, ((wd + pw) // scale, (h + ph) // scale), interpolation=cv2.INTER_AREA)
+        return cv2.resize(cv2.medianBlur(small, 5), (wd + pw, h + ph),
+                          interpolation=cv2.INTER_LINEAR)[:h, :wd].astype(np.float64) + base
+
+    rng = np.random.default_rng(9)
+    for shape in ((97, 131), (64, 64)):
+        z = 10.0 + np.cumsum(rng.normal(0, 0.05, shape), axis=1)
+        z[rng.random(shape) < 0.3] = np.nan
+        z[20:40, 30:60] = np.nan                      # a hole wider than the 5x5 window: cells of no neighbour
+        for scale in (1, 2):
+            assert np.array_equal(_local_median(z, scale, 10.0), reference(z, scale, 10.0)), (shape, scale)

@@ -181,8 +181,13 @@ def test_the_ring_fill_and_the_cleaning_hold_no_grid_sized_temporaries():
     assert peak < grid + 44 * MB, peak / MB
     assert finite_count(z32) == z32.size                  # every cell filled (the band reaches the corners here)
     z32 = _terrain(SHAPE, 12).astype(np.float32)
-    _, peak = _peak(clean_and_fill, z32, 0.1, in_place=True, tile=128)
+    one = z32.copy()
+    _, peak = _peak(clean_and_fill, one, 0.1, in_place=True, tile=128, threads=1)
     assert peak < 0.75 * grid, peak / MB                  # a band of tiles and one region's work
+    # Three tiles at a time: two regions' work more (under 10 MB each at tiles of 128), the same cells.
+    _, peak3 = _peak(clean_and_fill, z32, 0.1, in_place=True, tile=128, threads=3)
+    assert peak3 < peak + 2 * 10 * MB, (peak / MB, peak3 / MB)
+    assert np.array_equal(one, z32, equal_nan=True)
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])

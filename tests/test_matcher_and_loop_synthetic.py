@@ -156,3 +156,13 @@ def test_the_loop_holds_no_dsm_while_matching_and_one_while_warping(wet, survey,
     assert rep["status"] == "finished" and len(rep["iterations"]) == 3
     assert seen["matching"] == [0, 0], seen                 # nothing grid-sized while the photos are matched
     assert seen["warp"] == [1, 1], seen                     # the warp's own DSM (filled in place), no copy
+
+
+def test_the_ground_height_range_from_sift_brackets_the_truth(dry, survey):
+    from bathywarp.core.dsm import estimate_z_range
+    _, truth, _ = survey
+    lo, hi = estimate_z_range(dry)
+    t_lo, t_hi = np.nanpercentile(truth.data, [1, 99])
+    # SIFT's matches sample the terrain: their 1-99 % range lies inside the truth's full range, most of it.
+    assert np.nanmin(truth.data) - 0.3 < lo < hi < np.nanmax(truth.data) + 0.3, (lo, hi, t_lo, t_hi)
+    assert hi - lo > 0.6 * (t_hi - t_lo), (lo, hi, t_lo, t_hi)

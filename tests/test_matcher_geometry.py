@@ -62,3 +62,30 @@ def test_rectification_maps_between_their_nodes_are_within_a_hundredth_of_a_pixe
             assert inside.mean() > 0.5
             err = np.hypot(fast[0] - exact[0], fast[1] - exact[1])[inside]
             assert err.max() < 0.01, (cam.model, k, float(err.max()))
+
+
+def test_pixel_directions_are_the_rays_and_points_lie_on_them():
+    from bathywarp.core.matcher import pixel_directions
+    cam = Camera("OPENCV", 300, 200, np.array([260.0, 262.0, 150.5, 99.0, -0.05, 0.01, 0.0, 0.0]))
+    a = Pose(DOWN, np.array([0.0, 0.0, 50.0]))
+    b = Pose(DOWN, np.array([3.0, 7.0, 50.4]))
+    rect = rectify(cam, a, cam, b, (45.0, 60.0))
+    w, h = rect.size
+    rng = np.random.default_rng(4)
+    cols, rows = rng.integers(0, w, 500), rng.integers(0, h, 500)
+    for which in (0, 1):
+        by_col, by_row = pixel_directions(rect, which)
+        expect = rect.rays(cols.astype(float), rows.astype(float), which)
+        assert np.allclose(by_col[:, cols] + by_row[:, rows], expect.T, rtol=0, atol=1e-14)
+    # Every triangulated point lies on its left ray at the depth its disparity gives (closed form).
+    disp = np.full((h, w), np.nan, np.float32)
+    d = rng.uniform(-5.0, 5.0, 500).astype(np.float32)
+    disp[rows, cols] = d
+    pts = triangulate_disparity(rect, disp)
+    assert pts.shape == (len(set(zip(rows.tolist(), cols.tolist()))), 3) and pts.flags.c_contiguous
+    r, c = np.nonzero(np.isfinite(disp))
+    depth = rect.baseline * rect.focal / (disp[r, c].astype(float) + rect.cx[1] - rect.cx[0])
+    loc = (pts - rect.centres[0]) @ rect.rotation
+    assert np.allclose(loc[:, 2], depth, rtol=1e-12)
+    assert np.allclose(rect.focal * loc[:, 0] / loc[:, 2] + rect.cx[0], c, atol=1e-8)
+    assert np.allclose(rect.focal * loc[:, 1] / loc[:, 2] + rect.cy, r, atol=1e-8)
