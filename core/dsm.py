@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from .block import Block
 from .cluster import local, share, slots
 from .camera import backproject, ground_points
+from .envelope import HeightEnvelope
 from .errors import InputError, SettingsError
 from .fusion import CellSpill, keys_fit, medians_by_cell, tile_keys
 from .glint import glint_mask, masked_share
@@ -284,14 +285,17 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
               z_range: tuple[float, float] | None = None, surface: Surface | None = None,
               ior: float | None = None, settings: MatchSettings = MatchSettings(), threads: int | None = None,
               progress: Progress | None = None, cancelled: CancelCheck | None = None,
-              executor: Executor | None = None, spill_dir: str | None = None) -> DsmResult:
+              executor: Executor | None = None, spill_dir: str | None = None,
+              envelope: HeightEnvelope | None = None) -> DsmResult:
     """Dense DSM of the block's photos (``block`` must have photo paths). See the module docstring.
 
     ``grid``: the raster (or only its :class:`GridGeometry`) whose cells the DSM fills.
     ``executor`` (see :mod:`.cluster`): where the pairs are matched, one task each (default: a pool of
     ``threads`` threads here). The pairs' cells are fused in bounded memory (:mod:`.fusion`): spilled by
     tiles into a temporary folder in ``spill_dir`` (default the system's), reduced one tile at a time;
-    on ``executor`` too when ``spill_dir`` is given (it must then be storage the workers share)."""
+    on ``executor`` too when ``spill_dir`` is given (it must then be storage the workers share).
+    ``envelope``: the heights the ground may have (the last DSM's, widened, :mod:`.envelope`): each pair
+    searches only those under its footprint, within the search of ``z_range`` (:func:`pair_search`)."""
     t0 = time.perf_counter()
     block.require_photos()
     (z_lo, z_hi), search = _search_heights(block, z_range, surface, ior)
@@ -319,9 +323,10 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
 
     def one(pair: Pair) -> tuple[NDArray[np.uint32], NDArray[np.float32], int, dict[int, float]]:
         il, ir = block.images[pair.left], block.images[pair.right]
+        heights = pair_search(block, pair, search, envelope)
         with budget(inner):         # (the glint shares are kept by ``gray`` here: none to return)
             return _pair_cells(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose,
-                               _rect_depth_range(block, pair, search), scale, search, surface, ior, geom, settings,
+                               _rect_depth_range(block, pair, heights), scale, heights, surface, ior, geom, settings,
                                lambda: gray(pair.left), lambda: gray(pair.right)) + ({},)
 
     order = sorted(range(len(pairs)), key=lambda k: (pairs[k].left, pairs[k].right))
@@ -343,8 +348,9 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
 
             def submit(pair: Pair):
                 il, ir = block.images[pair.left], block.images[pair.right]
+                heights = pair_search(block, pair, search, envelope)
                 return executor.submit(match_task, block.camera_of(il), il.path, il.pose, block.camera_of(ir),
-                                       ir.path, ir.pose, _rect_depth_range(block, pair, search), scale, search,
+                                       ir.path, ir.pose, _rect_depth_range(block, pair, heights), scale, heights,
                                        water, ior, geom, settings)
         for pair, r in in_order(submit, todo, window, progress, cancelled):
             spill.add_keys(r[0], r[1])
@@ -518,6 +524,23 @@ class _GreyPhotos:
             while len(self.cache) > self.keep:
                 self.cache.popitem(last=False)
         return img
+
+
+def pair_search(block: Block, pair: Pair, search: tuple[float, float],
+                envelope: HeightEnvelope | None) -> tuple[float, float]:
+    """The heights ``pair`` searches: the ``envelope``'s over the box of the left photo's footprint on the
+    planes at the ``search`` heights (its matches are the left photo's pixels), kept within ``search``;
+    ``search`` itself without an envelope, or where it has no height there or none within ``search``."""
+    if envelope is None:
+        return search
+    im = block.images[pair.left]
+    cam = block.camera_of(im)
+    pts = np.concatenate([ground_points(cam, im.pose, z, step=32) for z in search])
+    got = envelope.over(float(pts[:, 0].min()), float(pts[:, 0].max()), float(pts[:, 1].min()), float(pts[:, 1].max()))
+    if got is None:
+        return search
+    lo, hi = max(search[0], got[0]), min(search[1], got[1])
+    return (lo, hi) if lo < hi else search
 
 
 def _rect_depth_range(block: Block, pair: Pair, search: tuple[float, float]) -> tuple[float, float]:

@@ -30,6 +30,7 @@ from .block import Block, BlockImage
 from .checks import check_block, check_overlap, crs_note, validate
 from .convergence import best_iteration, divergence, surface_change
 from .dsm import GridGeometry, build_dsm, estimate_z_range
+from .envelope import HeightEnvelope
 from .fusion import clean_spills
 from .errors import InputError
 from .io_colmap import write_colmap
@@ -346,13 +347,14 @@ def _iteration(run: _Run, k: int, resume_with: Raster | None) -> IterationStats 
     else:
         prev = run.dsm(k - 1)
         search = _widen(run.z_range, prev)
+        envelope = _envelope(run, prev)                      # (before the warp fills ``prev``'s holes)
         warped = _warp_iteration(run, k, prev, st)          # (it takes ``prev`` over: filled in place)
         del prev
         st.warp_seconds = round(time.perf_counter() - t0, 2)
         if s.reorient == "retriangulate":
             warped = _retriangulated(run, k, warped, st)
         new = _external_dsm(run, k, warped, st, resume_with) if s.dsm_source == "external" else \
-            _matched(run, k, warped, search, st)
+            _matched(run, k, warped, search, st, envelope)
         if new is None:
             return None
     if not new.valid_cells():
@@ -375,15 +377,16 @@ def _spill_dir(f: RunFolder, k: int) -> str:
     return folder
 
 
-def _matched(run: _Run, k: int, warped: Block, search: tuple[float, float], st: IterationStats) -> Raster:
-    """The embedded matcher's DSM of iteration ``k``'s warped photos, over the heights ``search``
-    (over-relaxed when asked)."""
+def _matched(run: _Run, k: int, warped: Block, search: tuple[float, float], st: IterationStats,
+             envelope: HeightEnvelope | None = None) -> Raster:
+    """The embedded matcher's DSM of iteration ``k``'s warped photos, over the heights ``search``, each
+    pair over those of ``envelope`` under it (over-relaxed when asked)."""
     s = run.settings
     t1 = time.perf_counter()
     check_cancel(run.cancelled, "the DSM of the warped photos")
     res = build_dsm(warped, grid=run.grid, cell=s.cell, z_range=search, settings=s.match,
                     threads=s.threads, progress=run.stage(k, "matching", "pairs"), cancelled=run.cancelled,
-                    executor=run.executor, spill_dir=_spill_dir(run.folder, k))
+                    executor=run.executor, spill_dir=_spill_dir(run.folder, k), envelope=envelope)
     new, st.dsm = res.raster, asdict(res.stats())
     st.dsm_seconds = round(time.perf_counter() - t1, 2)
     if new.valid_cells() and s.relaxation != 1.0:
@@ -412,11 +415,34 @@ def _external_dsm(run: _Run, k: int, warped: Block, st: IterationStats, resume_w
 def _level(run: _Run, raster: Raster) -> float | np.ndarray:
     """The water's height at ``raster``'s cells: the level of a horizontal plane (a number), else
     the surface's height per cell (an array of the raster's shape; NaN off a raster surface)."""
-    s = run.surface
-    if isinstance(s, WaterSurface) and s.is_horizontal:
-        return run.settings.water_level if run.settings.water_surface is None else float(s.offset)
-    gx, gy = np.meshgrid(raster.x_centres(), raster.y_centres())
-    return s.height_at(gx, gy)
+    if _is_flat(run):
+        return _level_at(run, np.zeros(0), np.zeros(0))
+    return _level_at(run, *np.meshgrid(raster.x_centres(), raster.y_centres()))
+
+
+def _is_flat(run: _Run) -> bool:
+    return isinstance(run.surface, WaterSurface) and run.surface.is_horizontal
+
+
+def _level_at(run: _Run, x: np.ndarray, y: np.ndarray) -> float | np.ndarray:
+    """The water's height at points (x, y): a number for a horizontal plane, else one per point."""
+    if _is_flat(run):
+        return run.settings.water_level if run.settings.water_surface is None else float(run.surface.offset)
+    return run.surface.height_at(x, y)
+
+
+#: The next DSM's search under a pair: the last DSM's heights under its footprint, the low end lowered by
+#: this share of the depth under the water (refraction's correction deepens the seabed by (n - 1) of its
+#: apparent depth under nadir rays, 0.56 at 42° off nadir, the corners of a 3:2 frame whose focal is 0.67
+#: its width) and both ends by ENVELOPE_MARGIN metres (see core.envelope).
+ENVELOPE_DEEPEN = 0.7
+ENVELOPE_MARGIN = 1.0
+
+
+def _envelope(run: _Run, prev: Raster) -> HeightEnvelope:
+    """The heights the next iteration's matching may find: ``prev``'s envelope, deepened under the water."""
+    env = HeightEnvelope.of(prev)
+    return env.deepened(_level_at(run, *env.centres()), ENVELOPE_DEEPEN, ENVELOPE_MARGIN)
 
 
 def _relaxed(new: Raster, prev: Raster, water_level: float | np.ndarray, omega: float) -> Raster:

@@ -166,3 +166,24 @@ def test_the_ground_height_range_from_sift_brackets_the_truth(dry, survey):
     # SIFT's matches sample the terrain: their 1-99 % range lies inside the truth's full range, most of it.
     assert np.nanmin(truth.data) - 0.3 < lo < hi < np.nanmax(truth.data) + 0.3, (lo, hi, t_lo, t_hi)
     assert hi - lo > 0.6 * (t_hi - t_lo), (lo, hi, t_lo, t_hi)
+
+
+def test_pairs_search_only_the_heights_under_them(dry, survey):
+    """With the truth's envelope, each pair searches a narrower range inside the block's search (the
+    terrain slopes across the block), and the DSM is as accurate as with the block's whole range."""
+    from bathywarp.core.dsm import _search_heights, pair_search
+    from bathywarp.core.envelope import HeightEnvelope
+
+    _, truth, gsd = survey
+    env = HeightEnvelope.of(truth).deepened(0.0, 0.7, 1.0)
+    _, search = _search_heights(dry, Z_RANGE, None, None)
+    pairs = select_pairs(dry, -1.0, MatchSettings())
+    got = [pair_search(dry, p, search, env) for p in pairs]
+    assert all(search[0] <= lo < hi <= search[1] for lo, hi in got)
+    assert np.mean([(hi - lo) / (search[1] - search[0]) for lo, hi in got]) < 0.9, got
+    assert pair_search(dry, pairs[0], search, None) == search
+    res = build_dsm(dry, z_range=Z_RANGE, envelope=env)
+    acc = compare_surfaces(res.raster, truth, 0.0, gsd=gsd)
+    for part in ("seabed", "land"):
+        assert acc[part]["rmse_gsd"] < 0.8, (part, acc[part])
+        assert acc[part]["coverage"] > 0.5, (part, acc[part])
