@@ -317,20 +317,25 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
         check_photo_size(im.path, block.camera_of(im))
     n_threads = threads or min(4, cpu_count())
     inner = share_of(n_threads, min(n_threads, len(pairs)))
-    gray = _GreyPhotos(block, scale, keep=2 * n_threads + 4, mask_glint=settings.mask_glint)
+    order = sorted(range(len(pairs)), key=lambda k: (pairs[k].left, pairs[k].right))
+    todo = [pairs[k] for k in order]
+    grey_bytes = max(block.camera_of(im).width * block.camera_of(im).height for im in block.images)
+    gray = _GreyPhotos(block, scale, max(2 * n_threads + 4, GREY_CACHE_BYTES // max(1, grey_bytes)), todo,
+                       mask_glint=settings.mask_glint)
     if not keys_fit(geom.shape):                  # the fusion's keys hold a cell index in 32 bits
         raise SettingsError(f"a DSM of {geom.shape[1]}x{geom.shape[0]} cells is too large; give a larger cell size")
 
     def one(pair: Pair) -> tuple[NDArray[np.uint32], NDArray[np.float32], int, dict[int, float]]:
         il, ir = block.images[pair.left], block.images[pair.right]
         heights = pair_search(block, pair, search, envelope)
-        with budget(inner):         # (the glint shares are kept by ``gray`` here: none to return)
-            return _pair_cells(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose,
-                               _rect_depth_range(block, pair, heights), scale, heights, surface, ior, geom, settings,
-                               lambda: gray(pair.left), lambda: gray(pair.right)) + ({},)
+        try:
+            with budget(inner):     # (the glint shares are kept by ``gray`` here: none to return)
+                return _pair_cells(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose,
+                                   _rect_depth_range(block, pair, heights), scale, heights, surface, ior, geom,
+                                   settings, lambda: gray(pair.left), lambda: gray(pair.right)) + ({},)
+        finally:
+            gray.done(pair)
 
-    order = sorted(range(len(pairs)), key=lambda k: (pairs[k].left, pairs[k].right))
-    todo = [pairs[k] for k in order]
     n_points = 0
     with contextlib.ExitStack() as stack:
         spill = stack.enter_context(CellSpill(geom.shape, spill_dir))
@@ -501,29 +506,53 @@ def _load_grey(path: str, camera, scale: float, mask_glint: bool) -> tuple[np.nd
     return img, (masked_share(glint) if glint is not None else None)
 
 
-class _GreyPhotos:
-    """The block's photos in grey at the matching scale, a bounded number held at once (an LRU)."""
+#: The matcher keeps at least this many bytes of grey photos where its count of them (2 per thread and 4) holds less.
+GREY_CACHE_BYTES = 64 << 20
 
-    def __init__(self, block: Block, scale: float, keep: int, mask_glint: bool = False) -> None:
+
+class _GreyPhotos:
+    """The block's photos in grey at the matching scale, for ``pairs`` (matched in that order): a photo is
+    kept until the last pair that uses it is done, at most ``keep`` at once; past that, the one whose next
+    pair comes last goes first (a strip's photos, shared by the pairs of two strips, are read once)."""
+
+    def __init__(self, block: Block, scale: float, keep: int, pairs: list[Pair], mask_glint: bool = False) -> None:
         self.block, self.scale, self.keep, self.mask_glint = block, scale, keep, mask_glint
-        self.cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self.cache: dict[int, np.ndarray] = {}
         self.lock = threading.Lock()
         self.glint_share: dict[int, float] = {}     # photo index: share of its pixels masked as glint
+        self.position = {(p.left, p.right): i for i, p in enumerate(pairs)}
+        self.waiting: dict[int, set[int]] = {}      # photo index: the positions of its pairs not done yet
+        for i, p in enumerate(pairs):
+            for k in (p.left, p.right):
+                self.waiting.setdefault(k, set()).add(i)
+
+    def _next_use(self, k: int) -> float:
+        return min(self.waiting.get(k) or (np.inf,))
 
     def __call__(self, k: int) -> np.ndarray:
         with self.lock:
             if k in self.cache:
-                self.cache.move_to_end(k)
                 return self.cache[k]
         im = self.block.images[k]
         img, share_ = _load_grey(im.path, self.block.camera_of(im), self.scale, self.mask_glint)
         if share_ is not None:
             self.glint_share[k] = share_
         with self.lock:
-            self.cache[k] = img
+            if self.waiting.get(k):
+                self.cache[k] = img
             while len(self.cache) > self.keep:
-                self.cache.popitem(last=False)
+                del self.cache[max(self.cache, key=self._next_use)]
         return img
+
+    def done(self, pair: Pair) -> None:
+        """``pair`` is matched: the photos no other pair waits for are let go of."""
+        with self.lock:
+            i = self.position.get((pair.left, pair.right))
+            for k in (pair.left, pair.right):
+                left = self.waiting.get(k, set())
+                left.discard(i)
+                if not left:
+                    self.cache.pop(k, None)
 
 
 def pair_search(block: Block, pair: Pair, search: tuple[float, float],

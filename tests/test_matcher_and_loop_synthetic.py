@@ -187,3 +187,32 @@ def test_pairs_search_only_the_heights_under_them(dry, survey):
     for part in ("seabed", "land"):
         assert acc[part]["rmse_gsd"] < 0.8, (part, acc[part])
         assert acc[part]["coverage"] > 0.5, (part, acc[part])
+
+
+def test_the_matchers_photos_are_read_once_and_let_go_of_after_their_last_pair(monkeypatch):
+    from types import SimpleNamespace
+
+    from bathywarp.core import dsm
+    from bathywarp.core.matcher import Pair
+
+    reads = []
+    monkeypatch.setattr(dsm, "_load_grey", lambda path, camera, scale, mask: (reads.append(path) or np.zeros(1), None))
+    block = SimpleNamespace(images=[SimpleNamespace(path=f"p{k}") for k in range(30)], camera_of=lambda im: None)
+    # Two strips of 15: each photo pairs with its neighbours and with three of the other strip.
+    pairs = sorted({(i, j) for i in range(30) for j in range(i + 1, 30)
+                    if (j - i == 1 and i != 14) or (i < 15 <= j and abs((j - 15) - i) <= 1)})
+    todo = [Pair(i, j, 0.3, 0.6) for i, j in pairs]
+    grey = dsm._GreyPhotos(block, 1.0, keep=40, pairs=todo)
+    for p in todo:
+        grey(p.left), grey(p.right)
+        grey.done(p)
+        assert all(any(q.left == k or q.right == k for q in todo[todo.index(p) + 1:]) for k in grey.cache)
+    assert sorted(reads) == sorted(f"p{k}" for k in range(30)) and not grey.cache     # once each, none kept
+    # Fewer kept than the pairs share: the photo needed last goes first, every photo still read.
+    reads.clear()
+    grey = dsm._GreyPhotos(block, 1.0, keep=4, pairs=todo)
+    for p in todo:
+        grey(p.left), grey(p.right)
+        assert len(grey.cache) <= 4
+        grey.done(p)
+    assert set(reads) == {f"p{k}" for k in range(30)} and len(reads) < 2 * len(todo)
