@@ -16,7 +16,8 @@ the simulator's beach, 80 % / 60 % overlap, grey PNG) at a reduced size, 1000 x 
   the child's ``ru_maxrss``; per stage, the highest resident size a thread sampling ``/proc/self/statm``
   every 20 ms saw while the stage ran (Linux; the top three stages through ``pipeline._provisional``,
   ``_warp_iteration`` and ``_matched``).
-- **floor**: what any such loop must do, measured on the same photos in the same run: decode +
+- **floor**: what any such loop must do, measured on the same photos in the same run (just before and
+  just after the loop, the mean of the two used, both printed): decode +
   identity ``cv2.remap`` + encode of every photo (once per warp pass), and bare
   ``cv2.StereoSGBM`` on the pairs the matcher chooses (``core.matcher.select_pairs``), rectified as
   it rectifies them (``rectify``, untimed), at the matching resolution with the same parameters
@@ -276,9 +277,14 @@ def main() -> None:
         gen = _run_child("generate", block=block, n=n, fmt=list(fmt), threads=a.gen_threads)
         run = os.path.join(work, f"run{n}")
         shutil.rmtree(run, ignore_errors=True)
+        # The floor measured just before and just after the loop, their mean used: on a shared machine the
+        # same SGBM varies by a quarter from minute to minute, and the loop runs between the two.
+        before = _run_child("floor", block=block, threads=a.threads)
         cor = _run_child("correct", block=block, run=run, iterations=a.iterations, threads=a.threads)
-        flo = _run_child("floor", block=block, threads=a.threads)
-        rows[n] = {"gen": gen, "correct": cor, "floor": flo}
+        after = _run_child("floor", block=block, threads=a.threads)
+        flo = dict(after, **{k: 0.5 * (before[k] + after[k]) for k in ("sgbm", "io")},
+                   max_rss_mb=max(before["max_rss_mb"], after["max_rss_mb"]))
+        rows[n] = {"gen": gen, "correct": cor, "floor": flo, "floors": (before, after)}
         floor = cor["dsm_passes"] * flo["sgbm"] + cor["warp_passes"] * flo["io"]
         print(f"\n{n} photos ({flo['pairs']} pairs, matching scale {flo['scale']:.3f}): generated in "
               f"{gen['seconds']:.1f} s ({gen['seconds'] / n / (fmt[0] * fmt[1] / 1e6):.2f} s/MP per photo, "
@@ -295,8 +301,9 @@ def main() -> None:
             print(f"    {k:<24}{cor[k]:>9.1f}{100 * cor[k] / cor['total']:>7.1f}%{mb(k)}")
         print(f"  {'total':<26}{cor['total']:>9.1f}   peak memory {cor['max_rss_mb']:.0f} MB")
         print(f"  floor: {cor['dsm_passes']} x SGBM {flo['sgbm']:.1f} s + {cor['warp_passes']} x "
-              f"decode/remap/encode {flo['io']:.1f} s = {floor:.1f} s (peak {flo['max_rss_mb']:.0f} MB); "
-              f"total / floor = {cor['total'] / floor:.2f}", flush=True)
+              f"decode/remap/encode {flo['io']:.1f} s = {floor:.1f} s (peak {flo['max_rss_mb']:.0f} MB; the mean "
+              f"of SGBM {before['sgbm']:.1f} s / {after['sgbm']:.1f} s and I/O {before['io']:.1f} s / "
+              f"{after['io']:.1f} s before / after the loop); total / floor = {cor['total'] / floor:.2f}", flush=True)
         rows[n]["floor_total"] = floor
     ns = sorted(rows)
     print("\nsummary (seconds, MB)")

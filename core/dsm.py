@@ -139,16 +139,16 @@ def _local_median(data: NDArray[np.float64], scale: int, base: float | None = No
         return data.copy()
     if base is None:
         base = float(np.median(data[valid]))
-    # (Work arrays reused in place: a region's cleaning is the peak of a survey's fusion.)
-    x = data - base
-    x[~valid] = 0.0
+    # (One work array, filtered in place: a region's cleaning is the peak of a survey's fusion.)
+    m = data - base
+    m[~valid] = 0.0
     w = cv2.boxFilter(valid.astype(np.float32), -1, (5, 5), normalize=False)     # counts: exact in float32
-    m = cv2.boxFilter(x, -1, (5, 5), normalize=False)
+    cv2.boxFilter(m, -1, (5, 5), dst=m, normalize=False)
     some = w > 0
     np.divide(m, w, out=m, where=some)                  # the neighbours' mean (float64: w is upcast exactly)
     m[~some] = 0.0                                      # (no neighbour: 0, not a running sum's residue)
-    np.copyto(m, x, where=valid)
-    del x, w, some
+    np.subtract(data, base, out=m, where=valid)         # the valid cells: their own heights
+    del w, some
     filled = m.astype(np.float32)
     del m
     h, wd = data.shape

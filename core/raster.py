@@ -241,8 +241,10 @@ def grow_by_rounds(data: NDArray[np.float64], todo: NDArray[np.bool_], rounds: i
     k = 0
     while todo.any() and (rounds is None or k < rounds):
         valid = np.isfinite(data)
-        total = cv2.filter2D(np.where(valid, data, 0.0), -1, kernel, borderType=cv2.BORDER_CONSTANT)
-        count = cv2.filter2D(valid.astype(np.float64), -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        total = np.where(valid, data, 0.0)
+        cv2.filter2D(total, -1, kernel, dst=total, borderType=cv2.BORDER_CONSTANT)        # (in place)
+        # The counts (at most 9) are exact in float32; the division upcasts them exactly.
+        count = cv2.filter2D(valid.astype(np.float32), -1, kernel, borderType=cv2.BORDER_CONSTANT)
         ready = todo & (count > 0)
         if not ready.any():
             break
