@@ -1,8 +1,8 @@
 """A DSM's height envelope: the lowest and highest height of each block of its cells.
 
 The matcher's search for a pair of photos need only span the heights of the ground that pair sees: the
-envelope of the last DSM over the pair's footprint, deepened under the water for what the next
-iteration's refraction correction may add. A coarse grid (a block of :data:`ENVELOPE_CELLS` cells a
+envelope of the last DSM over the pair's footprint, with margins, and as deep as the block's search
+wherever that footprint reaches under the water (:meth:`HeightEnvelope.widened`). A coarse grid (a block of :data:`ENVELOPE_CELLS` cells a
 side per value), made by bands of rows: no copy of the DSM.
 """
 from __future__ import annotations
@@ -50,13 +50,16 @@ class HeightEnvelope:
         rows, cols = self.low.shape
         return np.meshgrid(self.x0 + (np.arange(cols) + 0.5) * self.dx, self.y0 - (np.arange(rows) + 0.5) * self.dy)
 
-    def deepened(self, level: float | NDArray[np.float64], below: float, margin: float) -> "HeightEnvelope":
-        """The envelope widened: each block's low end lowered by ``below`` times its depth under ``level``
-        (the water's height, a number or one per block) and both ends moved out by ``margin`` (m)."""
-        # No water known at a block (a raster surface's level is NaN off it): no depth there.
-        depth = np.fmax(0.0, np.asarray(level, dtype=np.float64) - self.low)
-        return HeightEnvelope(self.x0, self.y0, self.dx, self.dy, self.low - below * depth - margin,
-                              self.high + margin)
+    def widened(self, level: float | NDArray[np.float64], margin: float) -> "HeightEnvelope":
+        """The envelope widened by ``margin`` (m) at both ends, and open below (−∞) at every block whose
+        lowest height lies under ``level`` (the water's height, a number or one per block; NaN: no water
+        known there): a pair that sees water searches as deep as the block's whole search, for a DSM's
+        seabed may lie shallower than the refraction alone explains (a surveyor's DSM over glinting or
+        bare water, reconstructed near the surface)."""
+        with np.errstate(invalid="ignore"):
+            wet = self.low < np.asarray(level, dtype=np.float64)
+        low = np.where(wet, -np.inf, self.low - margin)
+        return HeightEnvelope(self.x0, self.y0, self.dx, self.dy, low, self.high + margin)
 
     def over(self, xmin: float, xmax: float, ymin: float, ymax: float) -> tuple[float, float] | None:
         """(lowest, highest) over the blocks that the box [xmin, xmax] × [ymin, ymax] touches; None when
@@ -69,6 +72,6 @@ class HeightEnvelope:
         if c0 >= c1 or r0 >= r1:
             return None
         low, high = self.low[r0:r1, c0:c1], self.high[r0:r1, c0:c1]
-        if not np.isfinite(low).any():
+        if np.isnan(low).all():                 # (−∞, an open low end, is a height)
             return None
         return float(np.nanmin(low)), float(np.nanmax(high))

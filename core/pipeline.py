@@ -431,18 +431,16 @@ def _level_at(run: _Run, x: np.ndarray, y: np.ndarray) -> float | np.ndarray:
     return run.surface.height_at(x, y)
 
 
-#: The next DSM's search under a pair: the last DSM's heights under its footprint, the low end lowered by
-#: this share of the depth under the water (refraction's correction deepens the seabed by (n - 1) of its
-#: apparent depth under nadir rays, 0.56 at 42° off nadir, the corners of a 3:2 frame whose focal is 0.67
-#: its width) and both ends by ENVELOPE_MARGIN metres (see core.envelope).
-ENVELOPE_DEEPEN = 0.7
+#: The next DSM's search under a pair: the last DSM's heights under its footprint, this many metres
+#: wider at both ends, and as deep as the block's search where the footprint reaches under the water
+#: (see core.envelope).
 ENVELOPE_MARGIN = 1.0
 
 
 def _envelope(run: _Run, prev: Raster) -> HeightEnvelope:
-    """The heights the next iteration's matching may find: ``prev``'s envelope, deepened under the water."""
+    """The heights the next iteration's matching may find: ``prev``'s envelope, widened, open under the water."""
     env = HeightEnvelope.of(prev)
-    return env.deepened(_level_at(run, *env.centres()), ENVELOPE_DEEPEN, ENVELOPE_MARGIN)
+    return env.widened(_level_at(run, *env.centres()), ENVELOPE_MARGIN)
 
 
 def _relaxed(new: Raster, prev: Raster, water_level: float | np.ndarray, omega: float) -> Raster:

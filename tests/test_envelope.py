@@ -50,19 +50,25 @@ def test_a_box_gets_the_extremes_of_the_cells_it_touches_and_none_off_the_grid()
     assert env.over(100.0, 110.0, 495.0, 499.0) is None                 # over holes only
 
 
-def test_deepened_lowers_the_low_end_by_the_depth_under_the_water():
+def test_widened_opens_the_low_end_of_blocks_under_the_water():
     r = _dsm((64, 96), 3, np.float64)
     env = HeightEnvelope.of(r, 32)
-    d = env.deepened(0.0, 0.7, 1.0)
-    wet = env.low < 0
-    assert np.allclose(d.low[wet], env.low[wet] - 0.7 * (0.0 - env.low[wet]) - 1.0)
-    dry = env.low >= 0
+    d = env.widened(-3.0, 1.0)
+    wet = env.low < -3.0
+    assert wet.any() and (~wet & np.isfinite(env.low)).any()
+    assert np.all(d.low[wet] == -np.inf)
+    dry = env.low >= -3.0
     assert np.allclose(d.low[dry], env.low[dry] - 1.0) and np.allclose(d.high, env.high + 1.0, equal_nan=True)
     # No water known at a block (NaN level): only the margin.
     level = np.where(np.arange(env.low.shape[1])[None] % 2 == 0, 0.0, np.nan) * np.ones(env.low.shape)
-    d2 = env.deepened(level, 0.7, 1.0)
+    d2 = env.widened(level, 1.0)
+    assert np.all(d2.low[np.isfinite(env.low) & (level == 0.0)] == -np.inf)
     odd = np.isfinite(env.low) & np.isnan(level)
     assert np.allclose(d2.low[odd], env.low[odd] - 1.0)
     assert np.array_equal(np.isnan(d2.low), np.isnan(env.low))
+    # A box reaching a wet block searches from the bottom of the block's search (pair_search clamps -inf).
     xs, ys = env.centres()
     assert xs.shape == env.low.shape and np.isclose(xs[0, 0], 100.0 + 16 * 0.5) and np.isclose(ys[0, 0], 500.0 - 16 * 0.25)
+    i, j = np.argwhere(wet)[0]
+    lo, hi = d.over(xs[i, j] - 1.0, xs[i, j] + 1.0, ys[i, j] - 1.0, ys[i, j] + 1.0)
+    assert lo == -np.inf and hi == env.high[i, j] + 1.0

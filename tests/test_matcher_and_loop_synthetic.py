@@ -169,18 +169,20 @@ def test_the_ground_height_range_from_sift_brackets_the_truth(dry, survey):
 
 
 def test_pairs_search_only_the_heights_under_them(dry, survey):
-    """With the truth's envelope, each pair searches a narrower range inside the block's search (the
-    terrain slopes across the block), and the DSM is as accurate as with the block's whole range."""
+    """With the truth's envelope, each pair searches a range inside the block's search, narrower for
+    most (the terrain slopes across the block; a pair that sees water searches down to the search's
+    bottom), and the DSM is as accurate as with the block's whole range."""
     from bathywarp.core.dsm import _search_heights, pair_search
     from bathywarp.core.envelope import HeightEnvelope
 
     _, truth, gsd = survey
-    env = HeightEnvelope.of(truth).deepened(0.0, 0.7, 1.0)
+    env = HeightEnvelope.of(truth).widened(0.0, 1.0)
     _, search = _search_heights(dry, Z_RANGE, None, None)
     pairs = select_pairs(dry, -1.0, MatchSettings())
     got = [pair_search(dry, p, search, env) for p in pairs]
     assert all(search[0] <= lo < hi <= search[1] for lo, hi in got)
-    assert np.mean([(hi - lo) / (search[1] - search[0]) for lo, hi in got]) < 0.9, got
+    assert all(lo == search[0] for lo, hi in got)             # every photo here sees water
+    assert np.mean([(hi - lo) / (search[1] - search[0]) for lo, hi in got]) < 0.95, got
     assert pair_search(dry, pairs[0], search, None) == search
     res = build_dsm(dry, z_range=Z_RANGE, envelope=env)
     acc = compare_surfaces(res.raster, truth, 0.0, gsd=gsd)
