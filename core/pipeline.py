@@ -350,6 +350,7 @@ def _iteration(run: _Run, k: int, resume_with: Raster | None) -> IterationStats 
         envelope = _envelope(run, prev)                      # (before the warp fills ``prev``'s holes)
         warped = _warp_iteration(run, k, prev, st)          # (it takes ``prev`` over: filled in place)
         del prev
+        release()                                           # (the warp's buffers, before the matching)
         st.warp_seconds = round(time.perf_counter() - t0, 2)
         if s.reorient == "retriangulate":
             warped = _retriangulated(run, k, warped, st)
