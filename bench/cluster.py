@@ -11,7 +11,8 @@ warped photos. It runs
 - on a LocalCluster of ``--threads`` single-threaded worker processes (``--workers 2``);
 - on a LocalCluster of 1 single-threaded worker.
 
-For each: the time of the iteration (the cluster already up; its start-up is timed apart), the
+With ``--repeat N`` the three runs take turns N times, a fresh cluster each time. For each: the time of
+the iteration (the cluster already up; its start-up is timed apart), the fastest of the N runs compared, the
 ratio to the embedded run (target: the 2-worker cluster within 10 % of 2 threads), and whether
 DSM_0, DSM_1 (``np.array_equal``, NaNs equal) and every warped photo (bytes) are those of the
 embedded run. Needs Dask (``pip install 'bathywarp[dask]'``).
@@ -84,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--photos", type=int, default=60)
     ap.add_argument("--format", default="640x480")
     ap.add_argument("--threads", type=int, default=2, help="embedded threads, and workers of the larger cluster")
-    ap.add_argument("--repeat", type=int, default=1, help="runs of each (the fastest is kept)")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each, interleaved (the fastest is compared)")
     ap.add_argument("--keep", metavar="DIR", help="keep the block and the runs here (the block is reused)")
     args = ap.parse_args(argv)
     try:
@@ -103,25 +104,32 @@ def main(argv: list[str] | None = None) -> int:
     print(f"block: {info['photos']} photos of {fmt[0]}x{fmt[1]} (generated or reused in "
           f"{time.perf_counter() - t:.1f} s), GSD {info['gsd']:.3f} m; one snell iteration "
           f"(DSM_0 matched, {info['photos']} photos warped, DSM_1 matched)")
-    rows = []
+    # The runs interleaved, a fresh cluster for each (its start-up timed apart): on a shared machine the
+    # speed drifts by tens of per cent within minutes, and the fastest of each kind is compared.
     base_run = os.path.join(root, "run_threads")
-    base = min(_one(block_dir, base_run, args.threads, None) for _ in range(args.repeat))
-    rows.append((f"embedded, {args.threads} threads", base, None, None))
+    times: dict[str, list[float]] = {"threads": [], **{f"dask{n}": [] for n in (args.threads, 1)}}
+    starts: dict[str, list[float]] = {k: [] for k in times if k != "threads"}
+    for _ in range(args.repeat):
+        times["threads"].append(_one(block_dir, base_run, args.threads, None))
+        for n in (args.threads, 1):
+            t = time.perf_counter()
+            with open_cluster(workers=n) as ex:
+                starts[f"dask{n}"].append(time.perf_counter() - t)
+                times[f"dask{n}"].append(_one(block_dir, os.path.join(root, f"run_dask{n}"), None, ex))
+    base = min(times["threads"])
+    rows = [(f"embedded, {args.threads} threads", times["threads"], None, None)]
     for n in (args.threads, 1):
-        t = time.perf_counter()
-        with open_cluster(workers=n) as ex:
-            start = time.perf_counter() - t
-            run = os.path.join(root, f"run_dask{n}")
-            took = min(_one(block_dir, run, None, ex) for _ in range(args.repeat))
-        rows.append((f"LocalCluster {n} worker{'s' if n > 1 else ''} x 1 thread", took, start,
-                     _same(base_run, run)))
-    print(f"\n{'run':<34} {'seconds':>8} {'ratio':>7} {'start-up s':>11}  bit-identical (DSM_0, DSM_1, photos)")
+        rows.append((f"LocalCluster {n} worker{'s' if n > 1 else ''} x 1 thread", times[f"dask{n}"],
+                     min(starts[f"dask{n}"]), _same(base_run, os.path.join(root, f"run_dask{n}"))))
+    print(f"\n{'run':<34} {'fastest s':>9} {'ratio':>7} {'all runs s':>24} {'start-up s':>11}  "
+          "bit-identical (DSM_0, DSM_1, photos)")
     for name, took, start, same in rows:
         ident = "-" if same is None else ", ".join("yes" if same[k] else "NO" for k in ("dsm_00", "dsm_01", "photos"))
-        print(f"{name:<34} {took:8.2f} {took / base:7.3f} {'-' if start is None else f'{start:.2f}':>11}  {ident}")
-    over = rows[1][1] / base - 1.0
-    print(f"\noverhead of {args.threads} workers against {args.threads} threads: {100 * over:+.1f} % "
-          f"(target <= 10 %): {'met' if over <= 0.10 else 'NOT met'}")
+        print(f"{name:<34} {min(took):9.2f} {min(took) / base:7.3f} {' '.join(f'{t:.2f}' for t in took):>24} "
+              f"{'-' if start is None else f'{start:.2f}':>11}  {ident}")
+    over = min(rows[1][1]) / base - 1.0
+    print(f"\noverhead of {args.threads} workers against {args.threads} threads (fastest of {args.repeat} each): "
+          f"{100 * over:+.1f} % (target <= 10 %): {'met' if over <= 0.10 else 'NOT met'}")
     ok = all(all(r[3].values()) for r in rows[1:])
     print(f"bit-identical to the embedded run: {'yes' if ok else 'NO'}")
     if not args.keep:

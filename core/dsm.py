@@ -342,27 +342,33 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
         if executor is None:
             pool = stack.enter_context(ThreadPoolExecutor(max_workers=n_threads))
             window = 2 * n_threads
+            batches = [[pair] for pair in todo]
 
-            def submit(pair: Pair):
-                return pool.submit(one, pair)
+            def submit(batch: list[Pair]):
+                return pool.submit(lambda: [one(pair) for pair in batch])
         else:
-            # One task per pair on the executor (a cluster: the workers read the photos themselves); the
-            # pairs are fused in the same order, so the DSM is the embedded one to the bit.
+            # One task per run of consecutive pairs on the executor (a cluster: the workers read the photos
+            # themselves, and a run's pairs share them and one message each way); the pairs are fused in the
+            # same order, so the DSM is the embedded one to the bit.
             water = share(executor, surface)
-            window = 2 * slots(executor, n_threads)
+            n_slots = slots(executor, n_threads)
+            window = 2 * n_slots
+            batches = pair_batches(todo, n_slots)
 
-            def submit(pair: Pair):
-                il, ir = block.images[pair.left], block.images[pair.right]
-                heights = pair_search(block, pair, search, envelope)
-                return executor.submit(match_task, block.camera_of(il), il.path, il.pose, block.camera_of(ir),
-                                       ir.path, ir.pose, _rect_depth_range(block, pair, heights), scale, heights,
-                                       water, ior, geom, settings)
-        for pair, r in in_order(submit, todo, window, progress, cancelled):
-            spill.add_keys(r[0], r[1])
-            n_points += r[2]
-            for side, k in ((0, pair.left), (1, pair.right)):
-                if side in r[3]:
-                    gray.glint_share[k] = r[3][side]
+            def submit(batch: list[Pair]):
+                return executor.submit(match_batch, [_match_args(block, pair, search, envelope, scale)
+                                                     for pair in batch], water, ior, geom, settings)
+        done = 0
+        for batch, results in in_order(submit, batches, window, None, cancelled):
+            for pair, r in zip(batch, results):
+                spill.add_keys(r[0], r[1])
+                n_points += r[2]
+                for side, k in ((0, pair.left), (1, pair.right)):
+                    if side in r[3]:
+                        gray.glint_share[k] = r[3][side]
+                done += 1
+                if progress is not None:
+                    progress(done, len(todo), f"pair {done}")
         gray.cache.clear()
         release()                       # the matching's buffers, before the grid-sized stages
         # The tiles go to the cluster only when the spill lies in the run's folder (storage the workers share).
@@ -464,6 +470,39 @@ def match_task(cam_l, path_l: str, pose_l, cam_r, path_r: str, pose_r, depth: tu
         idx, z, n = _pair_cells(cam_l, pose_l, cam_r, pose_r, depth, scale, search, local(surface), ior, grid,
                                 settings, grey(path_l, cam_l, 0), grey(path_r, cam_r, 1))
     return idx, z, n, shares
+
+
+#: A cluster task matches a run of at most this many consecutive pairs ...
+BATCH_MOST = 8
+#: ... and each of the cluster's task slots gets at least this many runs (the load stays balanced).
+BATCHES_PER_SLOT = 6
+
+
+def pair_batches(pairs: list[Pair], n_slots: int) -> list[list[Pair]]:
+    """``pairs`` (in matching order) cut into runs of consecutive pairs, one cluster task each: runs of
+    equal length (within one), at most :data:`BATCH_MOST`, and :data:`BATCHES_PER_SLOT` runs per slot or
+    more. Neighbouring pairs share photos, which a worker then reads once."""
+    if not pairs:
+        return []
+    size = max(1, min(BATCH_MOST, len(pairs) // (BATCHES_PER_SLOT * max(1, int(n_slots)))))
+    n = -(-len(pairs) // size)
+    bounds = [round(i * len(pairs) / n) for i in range(n + 1)]
+    return [pairs[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def _match_args(block: Block, pair: Pair, search: tuple[float, float], envelope: HeightEnvelope | None,
+                scale: float) -> tuple:
+    """The pair's own arguments of :func:`match_task`: its photos, poses, depth range and search heights."""
+    il, ir = block.images[pair.left], block.images[pair.right]
+    heights = pair_search(block, pair, search, envelope)
+    return (block.camera_of(il), il.path, il.pose, block.camera_of(ir), ir.path, ir.pose,
+            _rect_depth_range(block, pair, heights), scale, heights)
+
+
+def match_batch(items: list[tuple], surface: Surface | None, ior: float | None, grid: GridGeometry,
+                settings: MatchSettings) -> list[tuple[NDArray[np.uint32], NDArray[np.float32], int, dict[int, float]]]:
+    """:func:`match_task` for each pair's arguments in ``items`` (:func:`_match_args`), in order: one cluster task."""
+    return [match_task(*item, surface, ior, grid, settings) for item in items]
 
 
 _WORKER_GREY: OrderedDict[tuple, tuple[np.ndarray, float | None]] = OrderedDict()

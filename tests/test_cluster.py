@@ -100,6 +100,22 @@ def test_warp_and_matching_on_a_cluster_are_the_embedded_run_to_the_bit(wet, clu
               build_dsm(block, z_range=Z_RANGE, surface=s, ior=N, executor=cluster))
 
 
+def test_runs_of_pairs_on_a_cluster_are_the_embedded_dsm_with_every_pair_reported(wet, cluster, monkeypatch):
+    """A cluster task matches a run of consecutive pairs (here runs of up to 4, forced on the small block):
+    the same DSM, and progress still counts every pair once, in order."""
+    import bathywarp.core.dsm as dsm
+
+    root, block, truth = wet
+    ref = build_dsm(block, z_range=Z_RANGE, threads=2)
+    monkeypatch.setattr(dsm, "BATCHES_PER_SLOT", 1)
+    monkeypatch.setattr(dsm, "BATCH_MOST", 4)
+    seen = []
+    got = build_dsm(block, z_range=Z_RANGE, executor=cluster, progress=lambda d, t, m: seen.append((d, t, m)))
+    _same_dsm(ref, got)
+    assert ref.pairs >= 6
+    assert seen == [(k, ref.pairs, f"pair {k}") for k in range(1, ref.pairs + 1)]
+
+
 def test_cli_warp_with_two_workers_end_to_end(wet, tmp_path, run_cli):
     pytest.importorskip("distributed")
     root = wet[0]
@@ -213,3 +229,20 @@ def test_cluster_settings_are_checked():
         check_cluster("tcp://h:8786", 2)
     with pytest.raises(SettingsError, match="at least 1"):
         check_cluster(None, 0)
+
+
+@pytest.mark.parametrize("n_pairs", [0, 1, 5, 11, 82, 1000])
+@pytest.mark.parametrize("n_slots", [1, 2, 16])
+def test_pair_batches_cut_the_pairs_in_order_into_balanced_runs(n_pairs, n_slots):
+    from bathywarp.core.dsm import BATCH_MOST, BATCHES_PER_SLOT, pair_batches
+    from bathywarp.core.matcher import Pair
+
+    pairs = [Pair(k, k + 1, 1.0, 0.5) for k in range(n_pairs)]
+    runs = pair_batches(pairs, n_slots)
+    assert [p for run in runs for p in run] == pairs          # every pair once, in order
+    sizes = [len(run) for run in runs]
+    assert all(sizes) and (not sizes or max(sizes) - min(sizes) <= 1)
+    assert not sizes or max(sizes) <= BATCH_MOST
+    assert len(runs) >= min(n_pairs, BATCHES_PER_SLOT * n_slots)   # enough runs to keep every slot busy
+    if n_pairs >= BATCH_MOST * BATCHES_PER_SLOT * n_slots:
+        assert min(sizes) >= BATCH_MOST - 1                  # a large block: few, long runs
