@@ -65,6 +65,8 @@ _SUBFILE_REDUCED, _SUBFILE_MASK = 1, 4
 _MAX_PAGES = 256               # IFDs looked through for the full-resolution image and its mask
 _DTYPES = {"float32": np.float32, "float64": np.float64, "int16": np.int16}
 _TILE = 256                    # the side of the tiles a DSM is written in
+#: Bytes of tiles tifffile converts and compresses at once (its default, 512 MB, is a whole survey grid's copy).
+_WRITE_BUFFER = 16 << 20
 
 
 def _geokeys(tags: dict) -> dict[int, int]:
@@ -472,8 +474,9 @@ def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "fl
         nodata = raster.nodata if raster.nodata is not None else (-32768.0 if dtype == "int16" else -9999.0)
 
     def converted(rows: np.ndarray) -> np.ndarray:
-        got = np.add(rows, z_shift, dtype=np.float64) if z_shift else rows    # (the shift in float64, a band at a time)
-        got = np.where(np.isfinite(got), got, nodata)
+        # (the shift in float64, a band at a time, nodata set in that one copy)
+        got = np.add(rows, z_shift, dtype=np.float64) if z_shift else np.array(rows)
+        got[~np.isfinite(got)] = nodata
         return np.clip(np.rint(got), -32768, 32767).astype(np_type) if dtype == "int16" else got.astype(np_type)
 
     keys = [1, 1, 0, 0]
@@ -507,4 +510,5 @@ def write_geotiff(raster: Raster, path: str | os.PathLike[str], dtype: str = "fl
                         yield np.ascontiguousarray(band[:, c:c + _TILE])
             tifffile.imwrite(tmp, tiles(), shape=(rows, cols), dtype=np_type, tile=(_TILE, _TILE),
                              compression="zlib", extratags=extratags, metadata=None,
-                             maxworkers=inner_threads())      # (tifffile's default: half the cores)
+                             maxworkers=inner_threads(),      # (tifffile's default: half the cores)
+                             buffersize=_WRITE_BUFFER)

@@ -171,6 +171,21 @@ def test_reading_a_dsm_back_holds_one_grid_of_the_file_type(tmp_path):
     assert peak < grid + 20 * MB, peak / MB              # (was the grid in float64, masks and the whole file)
 
 
+def test_writing_a_dsm_converts_and_compresses_a_bounded_part_of_it_at_a_time(tmp_path, monkeypatch):
+    """tifffile's default converts and compresses 512 MB of tiles at once (a survey grid's copy); the writer
+    bounds it (here to 2 MB, on 2 threads): well under the grid, and the same file."""
+    from bathywarp.core.threads import budget
+
+    z32 = _terrain(SHAPE, 14).astype(np.float32)
+    a, b = os.path.join(tmp_path, "a.tif"), os.path.join(tmp_path, "b.tif")
+    with budget(2):
+        write_geotiff(Raster(z32, 0.0, 0.0, 0.1, 0.1, copy=False), a, z_shift=100.0)
+        monkeypatch.setattr(io_geotiff, "_WRITE_BUFFER", 2 * MB)
+        _, peak = _peak(write_geotiff, Raster(z32, 0.0, 0.0, 0.1, 0.1, copy=False), b, z_shift=100.0)
+    assert peak < 0.7 * z32.nbytes, peak / MB             # (was the grid's tiles and their deflate: 1.2x)
+    assert open(a, "rb").read() == open(b, "rb").read()
+
+
 def test_the_ring_fill_and_the_cleaning_hold_no_grid_sized_temporaries():
     z32 = _terrain(SHAPE, 11).astype(np.float32)
     grid = z32.nbytes
