@@ -1,10 +1,11 @@
 """Where the per-photo warp and the per-pair matching run: threads in this process (the default), or Dask.
 
 The core parallelises two loops: :func:`~.photowarp.warp_block` one task per photo,
-:func:`~.dsm.build_dsm` one task per pair. Both take an optional ``executor``: anything
-with ``submit(fn, *args) -> concurrent.futures.Future`` (a :class:`concurrent.futures.Executor`,
-or the :class:`ClusterExecutor` of :func:`open_cluster` over a Dask cluster). Without one they
-run in a thread pool as always.
+:func:`~.dsm.build_dsm` one task per pair (on a cluster, per run of consecutive pairs:
+:func:`~.dsm.pair_batches`). Both take an optional ``executor``: anything with
+``submit(fn, *args) -> concurrent.futures.Future`` (a :class:`concurrent.futures.Executor`, or the
+:class:`ClusterExecutor` of :func:`open_cluster` over a Dask cluster). Without one they run in a
+thread pool as always.
 
 The tasks are top-level functions on plain data (paths, numpy arrays, the camera, pose,
 surface and settings dataclasses), so they pickle. The photos are read and the warped

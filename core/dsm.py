@@ -290,10 +290,11 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
     """Dense DSM of the block's photos (``block`` must have photo paths). See the module docstring.
 
     ``grid``: the raster (or only its :class:`GridGeometry`) whose cells the DSM fills.
-    ``executor`` (see :mod:`.cluster`): where the pairs are matched, one task each (default: a pool of
-    ``threads`` threads here). The pairs' cells are fused in bounded memory (:mod:`.fusion`): spilled by
-    tiles into a temporary folder in ``spill_dir`` (default the system's), reduced one tile at a time;
-    on ``executor`` too when ``spill_dir`` is given (it must then be storage the workers share).
+    ``executor`` (see :mod:`.cluster`): where the pairs are matched, a task per run of consecutive pairs
+    (:func:`pair_batches`); default a pool of ``threads`` threads here, a task per pair. The pairs' cells
+    are fused in bounded memory (:mod:`.fusion`): spilled by tiles into a temporary folder in ``spill_dir``
+    (default the system's), reduced one tile at a time; on ``executor`` too when ``spill_dir`` is given (it
+    must then be storage the workers share).
     ``envelope``: the heights the ground may have (the last DSM's, widened, :mod:`.envelope`): each pair
     searches only those under its footprint, within the search of ``z_range`` (:func:`pair_search`)."""
     t0 = time.perf_counter()
