@@ -1,6 +1,8 @@
 """When the loop stops: converged, diverged, and which iteration to keep."""
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 
 from .raster import Raster, row_bands
@@ -36,22 +38,24 @@ def best_iteration(iterations: list[dict]) -> int:
     return min(ch)[1] if ch else iterations[-1]["iteration"]
 
 
-def surface_change(new: Raster, old, water_level) -> SurfaceChange:
+def surface_change(new: Raster, old, water_level: float | np.ndarray | Callable) -> SurfaceChange:
     """Change of the submerged DSM between two iterations (new − old, at ``new``'s cells).
 
     ``old``: a :class:`~.raster.Raster`, or anything that samples as one (:class:`~.loaders.DsmFile`: a DSM
     on disk, read a window of rows for each band).
-    ``water_level``: a number, or the water's height per cell of ``new`` (an array of its shape).
-    By bands of rows (about 260 000 cells each), so it needs no grid-sized temporaries.
+    ``water_level``: a number, the water's height per cell of ``new`` (an array of its shape), or a function
+    of the cells' (x, y) giving it (asked one band at a time: a tilted or a raster surface without a
+    grid of heights). By bands of rows (about 260 000 cells each), so it needs no grid-sized temporaries.
     """
     xs, ys = new.x_centres(), new.y_centres()
-    level = np.asarray(water_level, dtype=np.float64)
+    level = None if callable(water_level) else np.asarray(water_level, dtype=np.float64)
     n, total, total_abs, total_sq = 0, 0.0, 0.0, 0.0
     for rows in row_bands(new.data, 1 << 18):
         gx, gy = np.meshgrid(xs, ys[rows])
         prev = old.sample(gx, gy)
         cur = new.data[rows].astype(np.float64, copy=False)           # (a float32 DSM compared in float64)
-        w = level[rows] if level.ndim == 2 else level
+        w = np.asarray(water_level(gx, gy), dtype=np.float64) if level is None else \
+            level[rows] if level.ndim == 2 else level
         sub = np.isfinite(prev) & np.isfinite(cur) & ((cur < w) | (prev < w))
         d = (cur - prev)[sub]
         n += int(d.size)

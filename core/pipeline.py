@@ -363,7 +363,8 @@ def _iteration(run: _Run, k: int, resume_with: Raster | None) -> IterationStats 
     _save_dsm(new, run.block, f.dsm(k))
     release()                                   # (what the matching and the fusion let go of, before reading)
     # The last DSM read by windows as the change needs them: one grid in memory here, not two.
-    st.change = surface_change(new, DsmFile(f.dsm(k - 1), run.block.origin), _level(run, new))
+    st.change = surface_change(new, DsmFile(f.dsm(k - 1), run.block.origin),
+                               _flat_level(run) if _is_flat(run) else (lambda x, y: _level_at(run, x, y)))
     st.valid_share = new.valid_cells() / new.data.size
     st.seconds = round(time.perf_counter() - t0, 2)
     write_json(f.stats(k), st.to_dict())

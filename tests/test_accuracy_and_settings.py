@@ -30,7 +30,7 @@ def test_accuracy_statistics_by_hand():
 
 def test_surface_change_by_bands_equals_the_whole_grid():
     """surface_change goes by bands of rows: on a grid of several bands, on another grid, with a water level
-    per cell, it equals the whole-grid formula."""
+    per cell (an array, or a function of x and y), it equals the whole-grid formula."""
     rng = np.random.default_rng(2)
     new = Raster(rng.normal(-1.0, 2.0, (1500, 900)), 10.0, 900.0, 0.5, 0.5)      # 6 bands
     new.data[rng.random(new.shape) < 0.1] = np.nan
@@ -44,6 +44,15 @@ def test_surface_change_by_bands_equals_the_whole_grid():
     assert ch.cells == d.size > 100_000
     assert ch.mean == pytest.approx(np.mean(d), rel=1e-12) and ch.mean_abs == pytest.approx(np.mean(np.abs(d)), rel=1e-12)
     assert ch.rms == pytest.approx(np.sqrt(np.mean(d ** 2)), rel=1e-12)
+    # the level as a function of (x, y), asked a band at a time (a tilted plane): the same figures
+    asked = []
+
+    def tilted(x, y):
+        asked.append(x.shape)
+        return np.interp(x, [new.x_centres()[0], new.x_centres()[-1]], [-0.5, 0.5])
+
+    assert surface_change(new, old, tilted) == ch
+    assert len(asked) >= 6 and max(a[0] * a[1] for a in asked) < new.data.size / 4
 
 
 def test_correction_settings_are_checked():
