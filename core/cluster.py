@@ -178,6 +178,9 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
                     n_workers=int(workers), threads_per_worker=1, processes=True, dashboard_address=":0",
                     worker_dashboard_address=None, silence_logs=40))
             client = stack.enter_context(distributed.Client(cluster, timeout=timeout))
+        # Each task is one worker thread's (threads.budget): OpenCV's own pool on top would put two threads on
+        # every core a worker process has; on workers that join later too.
+        client.register_plugin(_one_thread_opencv(distributed), name="bathywarp-opencv-threads")
         ex = ClusterExecutor(client)
         try:
             yield ex
@@ -185,6 +188,24 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
             raise BathywarpError(LOST + f" ({type(exc).__name__}: {exc})") from exc
         finally:
             ex.shutdown(wait=False)
+
+
+def single_threaded_opencv() -> None:
+    """OpenCV's functions run on the calling thread only (its own thread pool off), in this process."""
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+def _one_thread_opencv(distributed: Any) -> Any:
+    """A Dask worker plugin that makes every worker's OpenCV single-threaded (:func:`single_threaded_opencv`)."""
+    class OneThreadOpenCV(distributed.WorkerPlugin):
+        idempotent = True
+
+        def setup(self, worker: Any) -> None:
+            single_threaded_opencv()
+
+    return OneThreadOpenCV()
 
 
 #: The line a run gives when its cluster went away under it.

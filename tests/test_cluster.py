@@ -116,6 +116,23 @@ def test_runs_of_pairs_on_a_cluster_are_the_embedded_dsm_with_every_pair_reporte
     assert seen == [(k, ref.pairs, f"pair {k}") for k in range(1, ref.pairs + 1)]
 
 
+def test_the_workers_opencv_runs_one_thread_per_task(cluster):
+    """Each task is one worker thread's: OpenCV's own pool is off on every worker, joining ones too; the
+    client's is left as it was."""
+    import cv2
+
+    before = cv2.getNumThreads()
+    assert set(cluster.client.run(cv2.getNumThreads).values()) == {1}
+    cluster.client.cluster.scale(3)
+    try:
+        cluster.client.wait_for_workers(3, timeout=60)
+        got = cluster.client.run(cv2.getNumThreads)
+        assert len(got) == 3 and set(got.values()) == {1}
+    finally:
+        cluster.client.cluster.scale(2)
+    assert cv2.getNumThreads() == before
+
+
 def test_cli_warp_with_two_workers_end_to_end(wet, tmp_path, run_cli):
     pytest.importorskip("distributed")
     root = wet[0]
