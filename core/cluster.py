@@ -190,20 +190,16 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
             ex.shutdown(wait=False)
 
 
-def single_threaded_opencv() -> None:
-    """OpenCV's functions run on the calling thread only (its own thread pool off), in this process."""
-    import cv2
-
-    cv2.setNumThreads(1)
-
-
 def _one_thread_opencv(distributed: Any) -> Any:
-    """A Dask worker plugin that makes every worker's OpenCV single-threaded (:func:`single_threaded_opencv`)."""
+    """A Dask worker plugin that turns OpenCV's own thread pool off on every worker (its functions run on
+    the task's thread)."""
     class OneThreadOpenCV(distributed.WorkerPlugin):
         idempotent = True
 
         def setup(self, worker: Any) -> None:
-            single_threaded_opencv()
+            import cv2
+
+            cv2.setNumThreads(1)
 
     return OneThreadOpenCV()
 

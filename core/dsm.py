@@ -360,7 +360,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
                 return executor.submit(match_batch, [_match_args(block, pair, search, envelope, scale)
                                                      for pair in batch], water, ior, geom, settings)
         done = 0
-        for batch, results in in_order(submit, batches, window, None, cancelled):
+        for batch, results in in_order(submit, batches, window, cancelled):
             for pair, r in zip(batch, results):
                 spill.add_keys(r[0], r[1])
                 n_points += r[2]

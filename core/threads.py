@@ -13,7 +13,7 @@ import threading
 from collections import deque
 from typing import Iterator
 
-from .progress import CancelCheck, Progress, check_cancel
+from .progress import CancelCheck, check_cancel
 
 _LOCAL = threading.local()
 
@@ -47,13 +47,11 @@ def budget(threads: int) -> Iterator[None]:
         _LOCAL.budget = old
 
 
-def in_order(submit, items: list, window: int, progress: Progress | None = None,
-             cancelled: CancelCheck | None = None) -> Iterator[tuple]:
+def in_order(submit, items: list, window: int, cancelled: CancelCheck | None = None) -> Iterator[tuple]:
     """(item, result) of ``submit(item)`` (a future) for every item, in order, at most ``window`` in flight
-    (what is kept waiting is bounded too); progress after each ("pair 12"), cancel between."""
+    (what is kept waiting is bounded too); cancel between."""
     pending: deque = deque()
     queue = deque(items)
-    done = 0
     try:
         while queue or pending:
             while queue and len(pending) < max(1, window):
@@ -62,11 +60,7 @@ def in_order(submit, items: list, window: int, progress: Progress | None = None,
             if cancelled is not None and cancelled():
                 check_cancel(cancelled, "dense matching")
             it, fut = pending.popleft()
-            result = fut.result()
-            done += 1
-            if progress is not None:
-                progress(done, len(items), f"pair {done}")
-            yield it, result
+            yield it, fut.result()
     finally:
         for _, f in pending:
             f.cancel()
