@@ -12,8 +12,13 @@ surface and settings dataclasses), so they pickle. The photos are read and the w
 photos written by the workers at the same paths: on a cluster, the photos and the output
 folder must be on storage every worker sees under the same path (NFS, a parallel file
 system). Results are bit for bit those of the embedded run: every task computes exactly
-what the thread does, and the reduction (the fusion of the pairs' cells into the DSM) runs on
-the client, in the same order.
+what the thread does, and the fusion of the pairs' cells into the DSM depends on the cells, not on where
+or in which order they were written. Where the run's folder is on that shared storage (the pipeline's
+runs), each matching task writes its pairs' cells into the fusion's spill there itself and the tiles are
+reduced by tasks too: only counts, and the finished tiles, come back to the client.
+
+The workers are made ready when the cluster opens (:func:`_worker_setup`): OpenCV's own thread pool off,
+and the modules the tasks run imported, so that their first tasks do not pay for it.
 
 Dask is optional (``pip install 'bathywarp[dask]'``); nothing here imports it before
 :func:`open_cluster` is called.
@@ -178,9 +183,10 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
                     n_workers=int(workers), threads_per_worker=1, processes=True, dashboard_address=":0",
                     worker_dashboard_address=None, silence_logs=40))
             client = stack.enter_context(distributed.Client(cluster, timeout=timeout))
-        # Each task is one worker thread's (threads.budget): OpenCV's own pool on top would put two threads on
-        # every core a worker process has; on workers that join later too.
-        client.register_plugin(_one_thread_opencv(distributed), name="bathywarp-opencv-threads")
+        # On every worker, joining ones too: each task is one worker thread's (threads.budget), so OpenCV's own
+        # pool on top would put two threads on every core a worker process has; and the tasks' modules are
+        # imported before the first task (~0.3 s a worker, else paid inside the run's first stage).
+        client.register_plugin(_worker_setup(distributed, TASK_MODULES), name="bathywarp-worker-setup")
         ex = ClusterExecutor(client)
         try:
             yield ex
@@ -190,18 +196,29 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
             ex.shutdown(wait=False)
 
 
-def _one_thread_opencv(distributed: Any) -> Any:
-    """A Dask worker plugin that turns OpenCV's own thread pool off on every worker (its functions run on
-    the task's thread)."""
-    class OneThreadOpenCV(distributed.WorkerPlugin):
+#: The modules whose functions the cluster's tasks run (the warp, the matching, the fusion's tiles).
+TASK_MODULES = tuple(f"{__package__}.{name}" for name in ("photowarp", "dsm", "fusion"))
+
+
+def _worker_setup(distributed: Any, modules: tuple[str, ...]) -> Any:
+    """A Dask worker plugin that makes each worker ready for Bathywarp's tasks: OpenCV's own thread pool off
+    (its functions run on the task's thread), and ``modules`` imported."""
+    class WorkerSetup(distributed.WorkerPlugin):
         idempotent = True
 
+        def __init__(self, names: tuple[str, ...]) -> None:
+            self.names = names
+
         def setup(self, worker: Any) -> None:
+            import importlib
+
             import cv2
 
             cv2.setNumThreads(1)
+            for name in self.names:
+                importlib.import_module(name)
 
-    return OneThreadOpenCV()
+    return WorkerSetup(modules)
 
 
 #: The line a run gives when its cluster went away under it.

@@ -25,7 +25,7 @@ from .cluster import local, share, slots
 from .camera import backproject, ground_points
 from .envelope import HeightEnvelope
 from .errors import InputError, SettingsError
-from .fusion import CellSpill, keys_fit, medians_by_cell, tile_keys
+from .fusion import CellSpill, SpillPart, keys_fit, medians_by_cell, tile_keys
 from .glint import glint_mask, masked_share
 from .intersect import intersect_lines
 from .memory import release
@@ -294,7 +294,8 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
     (:func:`pair_batches`); default a pool of ``threads`` threads here, a task per pair. The pairs' cells
     are fused in bounded memory (:mod:`.fusion`): spilled by tiles into a temporary folder in ``spill_dir``
     (default the system's), reduced one tile at a time; on ``executor`` too when ``spill_dir`` is given (it
-    must then be storage the workers share).
+    must then be storage the workers share), where each task also writes its pairs' cells into the spill
+    itself.
     ``envelope``: the heights the ground may have (the last DSM's, widened, :mod:`.envelope`): each pair
     searches only those under its footprint, within the search of ``z_range`` (:func:`pair_search`)."""
     t0 = time.perf_counter()
@@ -345,28 +346,34 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
             window = 2 * n_threads
             batches = [[pair] for pair in todo]
 
-            def submit(batch: list[Pair]):
-                return pool.submit(lambda: [one(pair) for pair in batch])
+            def submit(job: tuple[int, list[Pair]]):
+                return pool.submit(lambda: [one(pair) for pair in job[1]])
         else:
             # One task per run of consecutive pairs on the executor (a cluster: the workers read the photos
             # themselves, and a run's pairs share them and one message each way); the pairs are fused in the
-            # same order, so the DSM is the embedded one to the bit.
+            # same order, so the DSM is the embedded one to the bit. With the spill on storage the workers
+            # share, a task writes its cells there itself (only counts come back: the client receives no
+            # cells, and on many machines does not become the one every pair's cells pass through).
             water = share(executor, surface)
             n_slots = slots(executor, n_threads)
             window = 2 * n_slots
             batches = pair_batches(todo, n_slots)
+            part = (spill.folder, spill.tile) if spill_dir is not None else None
 
-            def submit(batch: list[Pair]):
+            def submit(job: tuple[int, list[Pair]]):
                 return executor.submit(match_batch, [_match_args(block, pair, search, envelope, scale)
-                                                     for pair in batch], water, ior, geom, settings)
+                                                     for pair in job[1]], water, ior, geom, settings,
+                                       None if part is None else (*part, job[0]))
         done = 0
-        for batch, results in in_order(submit, batches, window, cancelled):
+        for (_, batch), results in in_order(submit, list(enumerate(batches)), window, cancelled):
             for pair, r in zip(batch, results):
                 spill.add_keys(r[0], r[1])
                 n_points += r[2]
                 for side, k in ((0, pair.left), (1, pair.right)):
                     if side in r[3]:
                         gray.glint_share[k] = r[3][side]
+                if len(r) > 4:
+                    spill.add_written(r[4])
                 done += 1
                 if progress is not None:
                     progress(done, len(todo), f"pair {done}")
@@ -501,9 +508,21 @@ def _match_args(block: Block, pair: Pair, search: tuple[float, float], envelope:
 
 
 def match_batch(items: list[tuple], surface: Surface | None, ior: float | None, grid: GridGeometry,
-                settings: MatchSettings) -> list[tuple[NDArray[np.uint32], NDArray[np.float32], int, dict[int, float]]]:
-    """:func:`match_task` for each pair's arguments in ``items`` (:func:`_match_args`), in order: one cluster task."""
-    return [match_task(*item, surface, ior, grid, settings) for item in items]
+                settings: MatchSettings, spill: tuple[str, int, int] | None = None) -> list[tuple]:
+    """:func:`match_task` for each pair's arguments in ``items`` (:func:`_match_args`), in order: one cluster task.
+
+    ``spill``: (a :class:`~.fusion.CellSpill`'s folder on storage the workers share, its tile side, this
+    task's number): the pairs' cells are written there, as they come (a :class:`~.fusion.SpillPart`), and each
+    pair's come back empty, with the number of entries written as a fifth item."""
+    if spill is None:
+        return [match_task(*item, surface, ior, grid, settings) for item in items]
+    out = []
+    with SpillPart(*spill) as part:
+        for item in items:
+            keys, z, n, shares = match_task(*item, surface, ior, grid, settings)
+            part.add_keys(keys, z)
+            out.append((np.empty(0, keys.dtype), np.empty(0, z.dtype), n, shares, int(keys.size)))
+    return out
 
 
 _WORKER_GREY: OrderedDict[tuple, tuple[np.ndarray, float | None]] = OrderedDict()

@@ -3,18 +3,23 @@
 Each matched pair gives (cell index, median height) for the cells it saw. Holding every pair's
 cells until the end costs memory in proportion to the pairs (hundreds of MB per 100 photos at
 20 MP); instead each pair's cells are split by grid tile and appended to one file per tile as
-they come, and the median per cell is then taken one tile at a time. The median of a cell
-depends only on the heights it got, not on their order, so the result is the same to the bit
-as fusing everything at once, and the same whether the tiles are reduced here or on a cluster.
+they come, and the median per cell is then taken one tile at a time. On a cluster whose workers
+share the spill's folder, each task writes its pairs' cells there itself, one file per tile and
+task (:class:`SpillPart`), so that no cell passes through the client. The median of a cell
+depends only on the heights it got, not on their order or their files, so the result is the same
+to the bit as fusing everything at once, and the same whether the tiles are reduced here or on a
+cluster.
 """
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 import tempfile
+import uuid
 from concurrent.futures import Executor, ThreadPoolExecutor
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,6 +33,9 @@ ENTRY = np.dtype([("cell", "<u4"), ("z", "<f4")])
 #: Tile side in cells: about 100 MB of entries per tile at the overlaps a survey has.
 TILE = 512
 SPILL_PREFIX = ".fusion-"
+#: A tile's files in a spill: the client's own appends (``tile_000007.bin``) and the parts the cluster's
+#: tasks wrote (``tile_000007.000012.bin``: task 12's); a part being written has a hidden name.
+_TILE_FILE = re.compile(r"tile_(\d{6})(?:\.\d{6})?\.bin")
 
 
 def clean_spills(folder: str) -> None:
@@ -88,18 +96,23 @@ class CellSpill:
     def add_keys(self, keys: NDArray[np.uint32], z: NDArray[np.float32]) -> None:
         """Append one pair's cells, as sorted :func:`tile_keys` of this spill's tile, and heights: each tile's
         run of them is one write (no sort here)."""
-        if keys.size == 0:
-            return
-        per = self.tile * self.tile
-        tile = keys // np.uint32(per)
-        entries = np.empty(keys.size, dtype=ENTRY)
-        entries["cell"] = keys - tile * np.uint32(per)
-        entries["z"] = z
-        cuts = np.flatnonzero(np.r_[True, tile[1:] != tile[:-1], True])
-        for a, b in zip(cuts[:-1], cuts[1:]):
-            with open(self.path(int(tile[a])), "ab") as fh:
-                fh.write(memoryview(entries[a:b]).cast("B"))
-        self.entries += int(keys.size)
+        for tile, run in _tile_runs(keys, z, self.tile):
+            with open(self.path(tile), "ab") as fh:
+                fh.write(run)
+        self.entries += int(np.asarray(keys).size)
+
+    def add_written(self, n: int) -> None:
+        """Count ``n`` entries that a cluster task wrote into this spill's folder itself (:class:`SpillPart`)."""
+        self.entries += int(n)
+
+    def tile_files(self) -> dict[int, list[str]]:
+        """Every tile that got entries: its files (the client's appends and the cluster's parts), by name."""
+        files: dict[int, list[str]] = {}
+        for name in sorted(os.listdir(self.folder)):
+            m = _TILE_FILE.fullmatch(name)
+            if m:
+                files.setdefault(int(m.group(1)), []).append(os.path.join(self.folder, name))
+        return files
 
     def medians(self, executor: Executor | None = None, threads: int = 1,
                 dtype: type = np.float64) -> NDArray[np.float64]:
@@ -109,15 +122,17 @@ class CellSpill:
         ``executor``: where the tiles are reduced, one task each (the spill folder must then be on
         storage the workers share); default here, on ``threads`` threads (a few tiles in flight)."""
         data = np.full(self.shape, np.nan, dtype=dtype)
-        todo = [k for k in range(self.tiles[0] * self.tiles[1]) if os.path.isfile(self.path(k))]
+        files = self.tile_files()
+        todo = sorted(files)
         with contextlib.ExitStack() as stack:
             if executor is None and threads <= 1:
-                done: Iterator = ((k, tile_medians(self.path(k), self.tile)) for k in todo)
+                done: Iterator = ((k, tile_medians(files[k], self.tile)) for k in todo)
             elif executor is None:
                 pool = stack.enter_context(ThreadPoolExecutor(max_workers=threads))
-                done = in_order(lambda k: pool.submit(tile_medians, self.path(k), self.tile), todo, 2 * threads)
+                done = in_order(lambda k: pool.submit(tile_medians, files[k], self.tile), todo, 2 * threads)
             else:
-                futures = [(k, executor.submit(tile_medians, self.path(k), self.tile)) for k in todo]
+                # (rounded there: the same values, and a third less to send back)
+                futures = [(k, executor.submit(tile_medians, files[k], self.tile, dtype)) for k in todo]
                 done = ((k, f.result()) for k, f in futures)
             for k, (cells, med) in done:
                 tr, tc = divmod(k, self.tiles[1])
@@ -128,22 +143,93 @@ class CellSpill:
         return data
 
 
-def tile_medians(path: str, tile: int) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
-    """One tile's spilled entries reduced to (cell inside the tile, median height): a task (as
-    :func:`sorted_medians`, the keys made in the array the file is read into)."""
-    return _key_medians(_file_keys(path))
+class SpillPart:
+    """What one cluster task adds to a :class:`CellSpill` whose folder the workers share, written there by the
+    task itself (a context manager): its pairs' cells go to one file per tile, ``part`` (the task's number)
+    in the name. Each file is written under a hidden name and renamed when the task's last pair is in, so
+    that the spill holds a task's parts whole or not at all, and a task run again (its worker lost) writes
+    the same files over them."""
+
+    def __init__(self, folder: str, tile: int, part: int) -> None:
+        self.folder, self.tile, self.part = folder, int(tile), int(part)
+        self._token = uuid.uuid4().hex
+        self._open: dict[int, str] = {}
+        self.entries = 0
+
+    def __enter__(self) -> "SpillPart":
+        return self
+
+    def add_keys(self, keys: NDArray[np.uint32], z: NDArray[np.float32]) -> None:
+        """One pair's cells, as :meth:`CellSpill.add_keys` takes them."""
+        for tile, run in _tile_runs(keys, z, self.tile):
+            path = self._open.setdefault(tile, os.path.join(self.folder, f".part-{self._token}-{tile:06d}"))
+            with open(path, "ab") as fh:
+                fh.write(run)
+        self.entries += int(np.asarray(keys).size)
+
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            for tile, path in self._open.items():
+                os.replace(path, os.path.join(self.folder, f"tile_{tile:06d}.{self.part:06d}.bin"))
+            return
+        for path in self._open.values():
+            with contextlib.suppress(OSError):
+                os.remove(path)
 
 
-def _file_keys(path: str) -> NDArray[np.uint64]:
-    """:func:`_height_keys` of a spill file's entries, made in the array the file is read into (an entry is
+def _tile_runs(keys: NDArray[np.uint32], z: NDArray[np.float32], tile: int) -> Iterator[tuple[int, memoryview]]:
+    """Sorted :func:`tile_keys` and their heights as spill entries, a run of bytes per tile: (tile, bytes)."""
+    keys = np.asarray(keys)
+    if keys.size == 0:
+        return
+    per = tile * tile
+    tiles = keys // np.uint32(per)
+    entries = np.empty(keys.size, dtype=ENTRY)
+    entries["cell"] = keys - tiles * np.uint32(per)
+    entries["z"] = z
+    cuts = np.flatnonzero(np.r_[True, tiles[1:] != tiles[:-1], True])
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        yield int(tiles[a]), memoryview(entries[a:b]).cast("B")
+
+
+def tile_medians(paths: Sequence[str] | str, tile: int,
+                 dtype: type = np.float64) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
+    """One tile's spilled entries (its files, :meth:`CellSpill.tile_files`) reduced to (cell inside the tile,
+    median height in ``dtype``): a task (as :func:`sorted_medians`, the keys made in the array the files are
+    read into)."""
+    cells, med = _key_medians(_file_keys(paths))
+    return cells, med.astype(dtype, copy=False)
+
+
+def _file_keys(paths: Sequence[str] | str) -> NDArray[np.uint64]:
+    """:func:`_height_keys` of spill files' entries, made in the array the files are read into (an entry is
     8 bytes: as a little-endian 64-bit number, the cell in its low half, the height's bits in its high
     half): half a tile's entries more at the peak, not twice them."""
-    key = np.fromfile(path, dtype=np.dtype("<u8")).astype(np.uint64, copy=False)
+    key = _read_entries([paths] if isinstance(paths, str) else list(paths))
     z, cell = key_halves(key)                   # (views: the height's bits, the cell)
     cells = cell.copy()
     _height_order(z, out=cell)                  # the low half: the height's bits, made to sort
     z[...] = cells                              # the high half: the cell
     return key
+
+
+def _read_entries(paths: list[str]) -> NDArray[np.uint64]:
+    """The entries of ``paths`` one after the other, each as a little-endian 64-bit number, read into one array."""
+    sizes = [os.path.getsize(p) for p in paths]
+    for p, n in zip(paths, sizes):
+        if n % ENTRY.itemsize:
+            raise OSError(f"{p}: a fusion spill file of {n} bytes, not whole {ENTRY.itemsize}-byte entries")
+    key = np.empty(sum(sizes) // ENTRY.itemsize, dtype=np.dtype("<u8"))
+    buf, at = memoryview(key).cast("B"), 0
+    for p, n in zip(paths, sizes):
+        with open(p, "rb") as fh:
+            end = at + n
+            while at < end:
+                got = fh.readinto(buf[at:end])
+                if not got:
+                    raise OSError(f"{p}: a fusion spill file ended {end - at} bytes early")
+                at += got
+    return key.astype(np.uint64, copy=False)
 
 
 def medians_by_cell(cells: NDArray, z: NDArray[np.float32]) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:

@@ -100,34 +100,76 @@ def test_warp_and_matching_on_a_cluster_are_the_embedded_run_to_the_bit(wet, clu
               build_dsm(block, z_range=Z_RANGE, surface=s, ior=N, executor=cluster))
 
 
-def test_runs_of_pairs_on_a_cluster_are_the_embedded_dsm_with_every_pair_reported(wet, cluster, monkeypatch):
+@pytest.mark.parametrize("shared_spill", [False, True])
+def test_runs_of_pairs_on_a_cluster_are_the_embedded_dsm_with_every_pair_reported(wet, cluster, monkeypatch,
+                                                                                  tmp_path, shared_spill):
     """A cluster task matches a run of consecutive pairs (here runs of up to 4, forced on the small block):
-    the same DSM, and progress still counts every pair once, in order."""
+    the same DSM, and progress still counts every pair once, in order. With the spill on storage the workers
+    share, the tasks write their cells there themselves: none reach the client, and the spill holds one
+    part per task and tile (and every entry the embedded run spilled)."""
     import bathywarp.core.dsm as dsm
+    from bathywarp.core.fusion import CellSpill
 
     root, block, truth = wet
-    ref = build_dsm(block, z_range=Z_RANGE, threads=2)
+    spill_dir = str(tmp_path / "spill") if shared_spill else None
+    seen_spill: dict = {}
+    medians = CellSpill.medians
+
+    def spy(self, *a, **kw):
+        seen_spill.setdefault("files", []).append(sorted(os.path.basename(p) for f in self.tile_files().values()
+                                                         for p in f))
+        seen_spill.setdefault("entries", []).append(self.entries)
+        return medians(self, *a, **kw)
+
+    monkeypatch.setattr(CellSpill, "medians", spy)
+    ref = build_dsm(block, z_range=Z_RANGE, threads=2, spill_dir=spill_dir)
     monkeypatch.setattr(dsm, "BATCHES_PER_SLOT", 1)
     monkeypatch.setattr(dsm, "BATCH_MOST", 4)
+    received = []
+    add_keys = CellSpill.add_keys
+    monkeypatch.setattr(CellSpill, "add_keys", lambda self, k, z: (received.append(k.size), add_keys(self, k, z)))
     seen = []
-    got = build_dsm(block, z_range=Z_RANGE, executor=cluster, progress=lambda d, t, m: seen.append((d, t, m)))
+    got = build_dsm(block, z_range=Z_RANGE, executor=cluster, progress=lambda d, t, m: seen.append((d, t, m)),
+                    spill_dir=spill_dir)
     _same_dsm(ref, got)
     assert ref.pairs >= 6
     assert seen == [(k, ref.pairs, f"pair {k}") for k in range(1, ref.pairs + 1)]
+    assert len(received) == ref.pairs
+    assert seen_spill["entries"][0] == seen_spill["entries"][1] > 0
+    ref_files, got_files = seen_spill["files"]
+    assert all("." not in f[len("tile_"):-len(".bin")] for f in ref_files)     # the embedded run: one file a tile
+    if shared_spill:
+        assert sum(received) == 0
+        n_tasks = len(dsm.pair_batches(list(range(ref.pairs)), 2))
+        assert n_tasks >= 2
+        parts = {f.split(".")[1] for f in got_files}
+        assert parts == {f"{k:06d}" for k in range(n_tasks)} and len(got_files) >= n_tasks
+    else:
+        assert sum(received) == seen_spill["entries"][1] and got_files == ref_files
+    if spill_dir:
+        assert os.listdir(spill_dir) == []                  # the spill is gone, parts and all
 
 
-def test_the_workers_opencv_runs_one_thread_per_task(cluster):
-    """Each task is one worker thread's: OpenCV's own pool is off on every worker, joining ones too; the
-    client's is left as it was."""
+def test_workers_are_set_up_when_they_start(cluster):
+    """Each task is one worker thread's: OpenCV's own pool is off on every worker, joining ones too, and a
+    joining worker has the tasks' modules imported before its first task; the client's pool is left as it was."""
     import cv2
+
+    from bathywarp.core.cluster import TASK_MODULES
 
     before = cv2.getNumThreads()
     assert set(cluster.client.run(cv2.getNumThreads).values()) == {1}
+    old = set(cluster.client.scheduler_info()["workers"])
     cluster.client.cluster.scale(3)
     try:
         cluster.client.wait_for_workers(3, timeout=60)
         got = cluster.client.run(cv2.getNumThreads)
         assert len(got) == 3 and set(got.values()) == {1}
+        new = sorted(set(got) - old)
+        assert len(new) == 1 and len(TASK_MODULES) >= 3
+        # (asked through a builtin: a function of this test module would import the core on its way there)
+        for name in TASK_MODULES:
+            assert cluster.client.run(eval, f"{name!r} in __import__('sys').modules", workers=new) == {new[0]: True}
     finally:
         cluster.client.cluster.scale(2)
     assert cv2.getNumThreads() == before

@@ -8,6 +8,7 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 from bathywarp.core.fusion import CellSpill, clean_spills
 from bathywarp.core.raster import group_median
@@ -212,6 +213,60 @@ def test_spilled_keys_and_threads_give_the_same_grid(tmp_path):
             spill.add_keys(keys[order], z[order])
         got = spill.medians(threads=3)
     assert np.array_equal(got, expect, equal_nan=True)
+
+
+def test_parts_written_by_cluster_tasks_fuse_with_the_clients_own(tmp_path):
+    """Some pairs appended by the client, the others written as parts by "tasks" (SpillPart) into the same
+    folder: the grid of everything appended at once. A task that fails leaves nothing; one run again (its
+    worker lost) writes the same parts over them; an unfinished part's hidden file is not read."""
+    from bathywarp.core.fusion import SpillPart, tile_keys
+
+    rng = np.random.default_rng(9)
+    shape, tile = (700, 1100), 128
+    pairs = _pairs(rng, shape, 30)
+
+    def sorted_keys(idx, z):
+        keys = tile_keys(*np.divmod(idx, shape[1]), shape, tile)
+        order = np.argsort(keys, kind="stable")
+        return keys[order], z[order]
+
+    with CellSpill(shape, str(tmp_path), tile=tile) as spill:
+        for p in pairs:
+            spill.add(*p)
+        expect = spill.medians()
+    with CellSpill(shape, str(tmp_path), tile=tile) as spill:
+        for p in pairs[:10]:
+            spill.add(*p)
+        for part, run in enumerate((pairs[10:17], pairs[17:25], pairs[25:])):
+            for attempt in range(2 if part == 1 else 1):        # part 1: run twice, as after a lost worker
+                with SpillPart(spill.folder, tile, part) as w:
+                    for p in run:
+                        w.add_keys(*sorted_keys(*p))
+                spill.add_written(w.entries)
+        with pytest.raises(RuntimeError):
+            with SpillPart(spill.folder, tile, 7) as w:
+                w.add_keys(*sorted_keys(*pairs[0]))
+                raise RuntimeError("the task failed")
+        half = SpillPart(spill.folder, tile, 8)                 # a task stopped midway (its worker gone)
+        half.add_keys(*sorted_keys(*pairs[1]))
+        names = os.listdir(spill.folder)
+        assert any(n.startswith(".part-") for n in names) and not any(".000007." in n for n in names)
+        assert {n.split(".")[1] for n in names if n.count(".") == 2} == {"000000", "000001", "000002"}
+        assert sum(len(v) for v in spill.tile_files().values()) == len([n for n in names if n.startswith("tile_")])
+        got = spill.medians()
+        got_threads = spill.medians(threads=2, dtype=np.float32)
+    assert np.isfinite(expect).sum() > 100_000
+    assert np.array_equal(got, expect, equal_nan=True)
+    assert np.array_equal(got_threads, expect.astype(np.float32), equal_nan=True)
+
+
+def test_a_damaged_spill_file_is_named(tmp_path):
+    from bathywarp.core.fusion import tile_medians
+
+    path = tmp_path / "tile_000000.bin"
+    path.write_bytes(b"\0" * 12)
+    with pytest.raises(OSError, match="tile_000000.bin.*12 bytes"):
+        tile_medians([str(path)], 128)
 
 
 def test_a_pair_with_no_match_gives_no_cells():
