@@ -153,6 +153,17 @@ def slots(executor: Executor | None, default: int) -> int:
     return int(n) if n else default
 
 
+#: Dask settings for the local cluster that ``--workers`` starts (not for a scheduler a user runs): its
+#: periodic work made rarer. Idle, a cluster of 2 workers took 14 % of a core with Dask's defaults and 2 % with
+#: these (measured 2026-12-22); under load that is CPU the warp and the matching did not get.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.admin.tick.interval": "1s",              # 20 ms: each event loop's check; it still warns past 3 s
+    "distributed.worker.profile.enabled": False,          # every 10 ms: the dashboard's statistical profile
+    "distributed.admin.system-monitor.interval": "5s",    # 500 ms: the dashboard's CPU and memory plots
+    "distributed.worker.memory.monitor-interval": "1s",   # 100 ms: the nanny's check against its memory limit
+}
+
+
 @contextlib.contextmanager
 def open_cluster(scheduler: str | None = None, workers: int | None = None,
                  timeout: float = 30.0) -> Iterator[ClusterExecutor | None]:
@@ -178,11 +189,11 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
             # every large numpy temporary a fresh mmap: the matching ran about 15 % slower); one BLAS thread.
             environ = {k: v for k, v in dict(dask.config.get("distributed.nanny.pre-spawn-environ", {})).items()
                        if k != "MALLOC_TRIM_THRESHOLD_"}
-            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ, **LOCAL_CLUSTER_CONFIG}):
                 cluster = stack.enter_context(distributed.LocalCluster(
                     n_workers=int(workers), threads_per_worker=1, processes=True, dashboard_address=":0",
                     worker_dashboard_address=None, silence_logs=40))
-            client = stack.enter_context(distributed.Client(cluster, timeout=timeout))
+                client = stack.enter_context(distributed.Client(cluster, timeout=timeout))
         # On every worker, joining ones too: each task is one worker thread's (threads.budget), so OpenCV's own
         # pool on top would put two threads on every core a worker process has; and the tasks' modules are
         # imported before the first task (~0.3 s a worker, else paid inside the run's first stage).

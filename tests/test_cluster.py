@@ -175,6 +175,29 @@ def test_workers_are_set_up_when_they_start(cluster):
     assert cv2.getNumThreads() == before
 
 
+def test_the_local_cluster_runs_with_its_own_dask_settings(cluster):
+    """``--workers``' cluster does its periodic work less often: the scheduler's and every worker's event loop
+    tick once a second, their system monitors every 5 s, the nannies check memory every second, and the
+    workers run no profiler; the client's own configuration is left as it was."""
+    import dask
+
+    from bathywarp.core.cluster import LOCAL_CLUSTER_CONFIG
+
+    def periods(server) -> dict:
+        return {k: v.callback_time for k, v in server.periodic_callbacks.items()}
+
+    scheduler = cluster.client.run_on_scheduler(lambda dask_scheduler: periods(dask_scheduler))
+    workers = cluster.client.run(lambda dask_worker: periods(dask_worker))
+    assert (scheduler["tick"], scheduler["monitor"]) == (1000, 5000)
+    assert len(workers) == 2
+    for got in workers.values():
+        assert (got["tick"], got["monitor"], got["memory_monitor"]) == (1000, 5000, 1000)
+        assert not [k for k in got if k.startswith("profile")]
+    for key, value in LOCAL_CLUSTER_CONFIG.items():
+        assert set(cluster.client.run(dask.config.get, key).values()) == {value}, key
+        assert dask.config.get(key) != value, key
+
+
 def test_cli_warp_with_two_workers_end_to_end(wet, tmp_path, run_cli):
     pytest.importorskip("distributed")
     root = wet[0]
