@@ -162,7 +162,9 @@ class SpillPart:
     def add_keys(self, keys: NDArray[np.uint32], z: NDArray[np.float32]) -> None:
         """One pair's cells, as :meth:`CellSpill.add_keys` takes them."""
         for tile, run in _tile_runs(keys, z, self.tile):
-            path = self._open.setdefault(tile, os.path.join(self.folder, f".part-{self._token}-{tile:06d}"))
+            # (hidden, and named by the process writing it: ``.part-PID-TOKEN-TILE``)
+            path = self._open.setdefault(tile, os.path.join(self.folder,
+                                                            f".part-{os.getpid()}-{self._token}-{tile:06d}"))
             with open(path, "ab") as fh:
                 fh.write(run)
         self.entries += int(np.asarray(keys).size)

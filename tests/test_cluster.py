@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import signal
 import sys
 
 import numpy as np
@@ -271,6 +272,45 @@ def test_a_cluster_lost_midway_resumes_to_the_same_photos(wet, tmp_path):
     got = _warp(block, truth, out, threads=2, progress=lambda d, t, m: resumed.append(m))
     assert resumed[0] == "resumed"
     assert _strip(got) == _strip(ref) and _hashes(out) == _hashes(str(tmp_path / "ref"))
+
+
+def test_a_worker_lost_during_the_matching_gives_the_same_dsm(wet, tmp_path, monkeypatch):
+    """A worker killed half-way through a run of pairs whose cells it writes into the shared spill (its hidden
+    part is there): Dask runs its tasks again elsewhere, the half-written part is not read, and the DSM is the
+    embedded one."""
+    pytest.importorskip("distributed")
+    import time
+
+    import bathywarp.core.dsm as dsm
+    from bathywarp.core.cluster import open_cluster
+
+    root, block, truth = wet
+    ref = build_dsm(block, z_range=Z_RANGE, threads=2)
+    monkeypatch.setattr(dsm, "BATCHES_PER_SLOT", 1)
+    monkeypatch.setattr(dsm, "BATCH_MOST", 2)
+    assert len(dsm.pair_batches(list(range(ref.pairs)), 2)) >= 5
+    with open_cluster(workers=2) as ex:
+        pids = ex.client.run(os.getpid)
+        killed: list[int] = []
+
+        def lose(done: int, total: int, msg: str) -> None:     # at the first pair back, once a run is half written
+            if done > 1:
+                return
+            (spill,) = [os.path.join(tmp_path, n) for n in os.listdir(tmp_path)]
+            end = time.monotonic() + 60
+            while not killed and time.monotonic() < end:
+                for name in os.listdir(spill):
+                    if name.startswith(".part-") and int(name.split("-")[1]) in pids.values():
+                        killed.append(int(name.split("-")[1]))
+                        os.kill(killed[0], signal.SIGKILL)
+                        break
+                time.sleep(0.001)
+
+        got = build_dsm(block, z_range=Z_RANGE, executor=ex, spill_dir=str(tmp_path), progress=lose)
+        after = ex.client.run(os.getpid)
+    assert killed and killed[0] not in after.values() and len(set(after.values()) & set(pids.values())) == 1
+    _same_dsm(ref, got)
+    assert os.listdir(tmp_path) == []
 
 
 def test_a_cancel_on_a_cluster_keeps_the_finished_photos(wet, cluster, tmp_path):
