@@ -13,6 +13,7 @@ import hashlib
 import os
 import signal
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -171,8 +172,15 @@ def test_workers_are_set_up_when_they_start(cluster):
         # (asked through a builtin: a function of this test module would import the core on its way there)
         for name in TASK_MODULES:
             assert cluster.client.run(eval, f"{name!r} in __import__('sys').modules", workers=new) == {new[0]: True}
+        # the same Dask settings as the workers the cluster started with
+        periods = cluster.client.run(lambda dask_worker: dask_worker.periodic_callbacks["tick"].callback_time)
+        assert set(periods.values()) == {1000}
     finally:
         cluster.client.cluster.scale(2)
+        for _ in range(600):
+            if len(cluster.client.scheduler_info()["workers"]) == 2:
+                break
+            time.sleep(0.1)
     assert cv2.getNumThreads() == before
 
 
@@ -279,7 +287,6 @@ def test_a_worker_lost_during_the_matching_gives_the_same_dsm(wet, tmp_path, mon
     part is there): Dask runs its tasks again elsewhere, the half-written part is not read, and the DSM is the
     embedded one."""
     pytest.importorskip("distributed")
-    import time
 
     import bathywarp.core.dsm as dsm
     from bathywarp.core.cluster import open_cluster
