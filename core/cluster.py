@@ -189,20 +189,12 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
             # every large numpy temporary a fresh mmap: the matching ran about 15 % slower); one BLAS thread.
             environ = {k: v for k, v in dict(dask.config.get("distributed.nanny.pre-spawn-environ", {})).items()
                        if k != "MALLOC_TRIM_THRESHOLD_"}
-            # (given to the nannies whole, for the workers a later ``cluster.scale`` adds; those get Dask's
-            # default environment)
-            nested: dict = {}
-            for key, value in LOCAL_CLUSTER_CONFIG.items():
-                *path, last = key.split(".")
-                node = nested
-                for part in path:
-                    node = node.setdefault(part, {})
-                node[last] = value
-            nested = dask.config.merge(dask.config.config, nested)
+            # (a copy of the configuration in force given to the nannies as well, for the workers a later
+            # ``cluster.scale`` adds; those get Dask's default environment)
             with dask.config.set({"distributed.nanny.pre-spawn-environ": environ, **LOCAL_CLUSTER_CONFIG}):
                 cluster = stack.enter_context(distributed.LocalCluster(
                     n_workers=int(workers), threads_per_worker=1, processes=True, dashboard_address=":0",
-                    worker_dashboard_address=None, silence_logs=40, config=nested))
+                    worker_dashboard_address=None, silence_logs=40, config=dask.config.merge(dask.config.config)))
                 client = stack.enter_context(distributed.Client(cluster, timeout=timeout))
         # On every worker, joining ones too: each task is one worker thread's (threads.budget), so OpenCV's own
         # pool on top would put two threads on every core a worker process has; and the tasks' modules are

@@ -327,14 +327,14 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
     if not keys_fit(geom.shape):                  # the fusion's keys hold a cell index in 32 bits
         raise SettingsError(f"a DSM of {geom.shape[1]}x{geom.shape[0]} cells is too large; give a larger cell size")
 
-    def one(pair: Pair) -> tuple[NDArray[np.uint32], NDArray[np.float32], int, dict[int, float]]:
+    def one(pair: Pair) -> tuple[NDArray[np.uint32], NDArray[np.float32], int, dict[int, float], int]:
         il, ir = block.images[pair.left], block.images[pair.right]
         heights = pair_search(block, pair, search, envelope)
         try:
             with budget(inner):     # (the glint shares are kept by ``gray`` here: none to return)
                 return _pair_cells(block.camera_of(il), il.pose, block.camera_of(ir), ir.pose,
                                    _rect_depth_range(block, pair, heights), scale, heights, surface, ior, geom,
-                                   settings, lambda: gray(pair.left), lambda: gray(pair.right)) + ({},)
+                                   settings, lambda: gray(pair.left), lambda: gray(pair.right)) + ({}, 0)
         finally:
             gray.done(pair)
 
@@ -366,14 +366,13 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
                                        None if part is None else (*part, job[0]))
         done = 0
         for (_, batch), results in in_order(submit, list(enumerate(batches)), window, cancelled):
-            for pair, r in zip(batch, results):
-                spill.add_keys(r[0], r[1])
-                n_points += r[2]
+            for pair, (keys, z, points, shares, written) in zip(batch, results):
+                spill.add_keys(keys, z)                 # (none where the task wrote them itself)
+                spill.add_written(written)
+                n_points += points
                 for side, k in ((0, pair.left), (1, pair.right)):
-                    if side in r[3]:
-                        gray.glint_share[k] = r[3][side]
-                if len(r) > 4:
-                    spill.add_written(r[4])
+                    if side in shares:
+                        gray.glint_share[k] = shares[side]
                 done += 1
                 if progress is not None:
                     progress(done, len(todo), f"pair {done}")
@@ -511,11 +510,12 @@ def match_batch(items: list[tuple], surface: Surface | None, ior: float | None, 
                 settings: MatchSettings, spill: tuple[str, int, int] | None = None) -> list[tuple]:
     """:func:`match_task` for each pair's arguments in ``items`` (:func:`_match_args`), in order: one cluster task.
 
-    ``spill``: (a :class:`~.fusion.CellSpill`'s folder on storage the workers share, its tile side, this
-    task's number): the pairs' cells are written there, as they come (a :class:`~.fusion.SpillPart`), and each
-    pair's come back empty, with the number of entries written as a fifth item."""
+    Each pair's (cells, heights, points, glint shares, entries written here). ``spill``: (a
+    :class:`~.fusion.CellSpill`'s folder on storage the workers share, its tile side, this task's number): the
+    pairs' cells are written there as they come (a :class:`~.fusion.SpillPart`) and come back empty, with
+    their number; otherwise they come back, and none is written."""
     if spill is None:
-        return [match_task(*item, surface, ior, grid, settings) for item in items]
+        return [match_task(*item, surface, ior, grid, settings) + (0,) for item in items]
     out = []
     with SpillPart(*spill) as part:
         for item in items:
