@@ -199,7 +199,11 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
         # On every worker, joining ones too: each task is one worker thread's (threads.budget), so OpenCV's own
         # pool on top would put two threads on every core a worker process has; and the tasks' modules are
         # imported before the first task (~0.3 s a worker, else paid inside the run's first stage).
-        client.register_plugin(_worker_setup(distributed, TASK_MODULES), name="bathywarp-worker-setup")
+        try:
+            client.register_plugin(_worker_setup(distributed, TASK_MODULES), name="bathywarp-worker-setup")
+        except ImportError as exc:
+            raise SettingsError(f"a Dask worker cannot import Bathywarp's tasks ({exc}): every worker needs the "
+                                "same Python environment, with Bathywarp, as this machine") from exc
         ex = ClusterExecutor(client)
         try:
             yield ex

@@ -184,6 +184,18 @@ def test_workers_are_set_up_when_they_start(cluster):
     assert cv2.getNumThreads() == before
 
 
+def test_workers_that_cannot_import_the_tasks_are_refused_at_the_start(monkeypatch):
+    """A worker without Bathywarp (here: a task module no worker has) stops the cluster's opening with one
+    line that says so, not at the first task."""
+    pytest.importorskip("distributed")
+    import bathywarp.core.cluster as cl
+
+    monkeypatch.setattr(cl, "TASK_MODULES", cl.TASK_MODULES + ("bathywarp_no_such_module",))
+    with pytest.raises(SettingsError, match="cannot import .*bathywarp_no_such_module.*same Python environment"):
+        with cl.open_cluster(workers=1):
+            pass
+
+
 def test_the_local_cluster_runs_with_its_own_dask_settings(cluster):
     """``--workers``' cluster does its periodic work less often: the scheduler's and every worker's event loop
     tick once a second, their system monitors every 5 s, the nannies check memory every second, and the
