@@ -199,6 +199,7 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
         # On every worker, joining ones too: each task is one worker thread's (threads.budget), so OpenCV's own
         # pool on top would put two threads on every core a worker process has; and the tasks' modules are
         # imported before the first task (~0.3 s a worker, else paid inside the run's first stage).
+        _answers_named_here()
         try:
             client.register_plugin(_worker_setup(distributed, TASK_MODULES), name="bathywarp-worker-setup")
         except ImportError as exc:
@@ -217,25 +218,71 @@ def open_cluster(scheduler: str | None = None, workers: int | None = None,
 TASK_MODULES = tuple(f"{__package__}.{name}" for name in ("photowarp", "dsm", "fusion"))
 
 
+#: This copy's package: ``bathywarp``, or in Blender the extension's (``bl_ext.user_default.bathywarp``).
+PACKAGE = __package__.rpartition(".")[0]
+
+
 def _worker_setup(distributed: Any, modules: tuple[str, ...]) -> Any:
     """A Dask worker plugin that makes each worker ready for Bathywarp's tasks: OpenCV's own thread pool off
-    (its functions run on the task's thread), and ``modules`` imported."""
+    (its functions run on the task's thread), and ``modules`` imported.
+
+    The tasks name their functions and classes under the client's package (:data:`PACKAGE`). A worker that
+    has no such package, as a plain ``dask worker`` serving Blender has no ``bl_ext``, gives that name to its
+    own ``bathywarp`` (the same Bathywarp, installed with pip). (Defined here whole: the plugin travels by
+    value, to workers that may not import this module under its name.)"""
     class WorkerSetup(distributed.WorkerPlugin):
         idempotent = True
 
-        def __init__(self, names: tuple[str, ...]) -> None:
-            self.names = names
+        def __init__(self, package: str, names: tuple[str, ...]) -> None:
+            self.package, self.names = package, names
 
         def setup(self, worker: Any) -> None:
             import importlib
+            import pkgutil
+            import sys
+            import types
 
             import cv2
 
             cv2.setNumThreads(1)
+            try:
+                importlib.import_module(self.package)
+            except ImportError:
+                if self.package == "bathywarp":
+                    raise
+                core = importlib.import_module("bathywarp.core")    # (ImportError: no Bathywarp here at all)
+                for info in pkgutil.iter_modules(core.__path__):
+                    try:
+                        importlib.import_module(f"bathywarp.core.{info.name}")
+                    except ImportError:                         # (a module of an optional dependency)
+                        pass
+                parts = self.package.split(".")
+                for k in range(1, len(parts)):                  # bl_ext, bl_ext.user_default: empty packages
+                    name = ".".join(parts[:k])
+                    if name not in sys.modules:
+                        sys.modules[name] = types.ModuleType(name)
+                        sys.modules[name].__path__ = []
+                for name, mod in list(sys.modules.items()):
+                    if name == "bathywarp" or name.startswith("bathywarp."):
+                        sys.modules.setdefault(self.package + name[len("bathywarp"):], mod)
             for name in self.names:
                 importlib.import_module(name)
 
-    return WorkerSetup(modules)
+    return WorkerSetup(PACKAGE, modules)
+
+
+def _answers_named_here() -> None:
+    """In Blender, where this package is the extension's, the workers' answers (an error raised in a task) may
+    name their classes under a worker's own ``bathywarp``: where that name is free here, it is given to this
+    package's modules."""
+    import importlib.util
+    import sys
+
+    if PACKAGE == "bathywarp" or "bathywarp" in sys.modules or importlib.util.find_spec("bathywarp") is not None:
+        return
+    for name, mod in list(sys.modules.items()):
+        if name == PACKAGE or name.startswith(PACKAGE + "."):
+            sys.modules.setdefault("bathywarp" + name[len(PACKAGE):], mod)
 
 
 #: The line a run gives when its cluster went away under it.

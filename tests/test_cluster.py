@@ -10,9 +10,12 @@ The Dask tests are skipped where ``distributed`` is not installed.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
+import subprocess
 import sys
+import textwrap
 import time
 
 import numpy as np
@@ -194,6 +197,74 @@ def test_workers_that_cannot_import_the_tasks_are_refused_at_the_start(monkeypat
     with pytest.raises(SettingsError, match="cannot import .*bathywarp_no_such_module.*same Python environment"):
         with cl.open_cluster(workers=1):
             pass
+
+
+UNDER_ANOTHER_NAME = textwrap.dedent("""
+    import importlib.machinery, json, os, sys
+
+
+    class Ext:
+        @classmethod
+        def find_spec(cls, name, path=None, target=None):
+            return importlib.machinery.PathFinder.find_spec(name, [sys.argv[1]]) if name == "ext" else None
+
+
+    def main():
+        # This process has Bathywarp only as ext.bathywarp, as Blender has it as bl_ext.user_default.bathywarp: the
+        # package's own name hidden here, the other given by a finder of this process alone (set in main: the
+        # worker processes import this script too). The workers are plain Pythons with Bathywarp as bathywarp.
+        sys.meta_path[:] = [f for f in sys.meta_path if "Editable" not in getattr(f, "__name__", type(f).__name__)]
+        sys.meta_path.insert(0, Ext)
+        root, photos, cameras, truth, out = sys.argv[1:6]
+        from ext.bathywarp.core import cluster, errors, photos as ph
+        from ext.bathywarp.core.io_geotiff import read_geotiff
+        from ext.bathywarp.core.loaders import load_cameras
+        from ext.bathywarp.core.photowarp import warp_block
+        from ext.bathywarp.core.raycast import RaycastGrid
+        from ext.bathywarp.core.surface import WaterSurface
+        block = load_cameras(cameras, photos)
+        grid = RaycastGrid(read_geotiff(truth))
+        with cluster.open_cluster(workers=1) as ex:
+            stats = warp_block(block, grid, WaterSurface.horizontal(0.0), 1.34, out, os.path.join(out, ".meta"),
+                               executor=ex)
+            try:
+                ex.submit(ph.read_gray, os.path.join(out, "no such photo.png")).result()
+                raised = None
+            except errors.BathywarpError as exc:        # the worker's error, as this package's class
+                raised = type(exc).__name__
+        print(json.dumps({"package": cluster.PACKAGE, "here": "bathywarp" in sys.modules and
+                          sys.modules["bathywarp"] is sys.modules["ext.bathywarp"], "photos": len(stats),
+                          "raised": raised}))
+
+    if __name__ == "__main__":
+        main()
+""")
+
+
+def test_a_client_with_bathywarp_under_another_name_as_blender_has_it(wet, tmp_path):
+    """Blender's Bathywarp is ``bl_ext.REPO.bathywarp``; a plain ``dask worker`` has it as ``bathywarp``. A
+    client whose only Bathywarp is ``ext.bathywarp`` (in a process of its own) warps on such a worker, to the
+    embedded photos' bytes, and a task's error comes back as the client's own error class."""
+    pytest.importorskip("distributed")
+    root, block, truth = wet
+    ext = tmp_path / "packages" / "ext"            # (not beside the script: on the workers' path)
+    ext.mkdir(parents=True)
+    (ext / "__init__.py").write_text("")
+    os.symlink(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ext / "bathywarp")
+    script = tmp_path / "client" / "client.py"
+    script.parent.mkdir()
+    script.write_text(UNDER_ANOTHER_NAME)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, str(script), str(ext.parent), f"{root}/photos", f"{root}/colmap",
+                        f"{root}/truth.tif", str(out)], capture_output=True, text=True, timeout=600, cwd=str(tmp_path))
+    assert r.returncode == 0, r.stderr[-4000:]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got == {"package": "ext.bathywarp", "here": True, "photos": len(block.images), "raised": "InputError"}
+    from bathywarp.core.io_geotiff import read_geotiff
+
+    ref = _warp(block, read_geotiff(f"{root}/truth.tif"), str(tmp_path / "ref"), threads=2)   # (as the client read it)
+    assert len(ref) == len(block.images)
+    assert _hashes(str(out)) == _hashes(str(tmp_path / "ref"))
 
 
 def test_the_local_cluster_runs_with_its_own_dask_settings(cluster):
