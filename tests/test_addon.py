@@ -135,3 +135,35 @@ def test_built_zip_installs_and_enables_as_a_real_extension(tmp_path, sim_block)
     assert out["index"][0] == 0
     assert json.loads(out["index"][1].strip().splitlines()[-1])["ior"] == pytest.approx(1.3408, abs=5e-5)
     assert out["imported"] == ["FINISHED"] and out["cams"] == out["images"] == 8
+
+    # The installed extension's core on a local Dask cluster (where Dask is installed): its tasks name
+    # bl_ext.user_default.bathywarp, which the plain worker processes lack; they warp under their own bathywarp
+    # to the bytes of the extension's embedded warp.
+    out = run_blender_python(prelude + f"""
+    import hashlib, importlib
+    addon_utils.enable(name, default_set=True, handle_error=None)
+    def core(m):
+        return importlib.import_module(name + ".core." + m)
+    try:
+        import distributed
+    except ImportError:
+        distributed = None
+    D, T = {sim_block!r}, {str(tmp_path)!r}
+    block = core("loaders").load_cameras(D + "/colmap", D + "/photos")
+    grid = core("raycast").RaycastGrid(core("io_geotiff").read_geotiff(D + "/truth_dsm.tif"))
+    water = core("surface").WaterSurface.horizontal(0.0)
+    def warp(out, **kw):
+        core("photowarp").warp_block(block, grid, water, 1.34, out, out + "/.meta", **kw)
+        return {{f: hashlib.sha256(open(os.path.join(out, f), "rb").read()).hexdigest()
+                 for f in sorted(os.listdir(out)) if not f.startswith(".") and os.path.isfile(os.path.join(out, f))}}
+    got = {{"dask": distributed is not None, "package": core("cluster").PACKAGE}}
+    if distributed is not None:
+        embedded = warp(T + "/warp_threads", threads=2)
+        with core("cluster").open_cluster(workers=1) as ex:
+            on_cluster = warp(T + "/warp_dask", executor=ex)
+        got.update(photos=len(embedded), same=embedded == on_cluster)
+    print(json.dumps(got))
+    """, env={"BLENDER_USER_RESOURCES": user})
+    assert out["package"] == "bl_ext.user_default.bathywarp"
+    if out["dask"]:
+        assert out["photos"] == 8 and out["same"]
