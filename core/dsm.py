@@ -339,6 +339,8 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
             gray.done(pair)
 
     n_points = 0
+    # A spill in the run's folder lies on storage a cluster's workers share: they write into it and reduce its tiles.
+    on_workers = executor if spill_dir is not None else None
     with contextlib.ExitStack() as stack:
         spill = stack.enter_context(CellSpill(geom.shape, spill_dir))
         if executor is None:
@@ -358,7 +360,7 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
             n_slots = slots(executor, n_threads)
             window = 2 * n_slots
             batches = pair_batches(todo, n_slots)
-            part = (spill.folder, spill.tile) if spill_dir is not None else None
+            part = (spill.folder, spill.tile) if on_workers is not None else None
 
             def submit(job: tuple[int, list[Pair]]):
                 return executor.submit(match_batch, [_match_args(block, pair, search, envelope, scale)
@@ -378,10 +380,9 @@ def build_dsm(block: Block, cell: float | None = None, grid: "Raster | GridGeome
                     progress(done, len(todo), f"pair {done}")
         gray.cache.clear()
         release()                       # the matching's buffers, before the grid-sized stages
-        # The tiles go to the cluster only when the spill lies in the run's folder (storage the workers share).
         # The grid in float32, the type a DSM is written in (a survey's grid in half the memory; the
         # cleaning computes in float64 and rounds once).
-        data = spill.medians(executor if spill_dir is not None else None, threads=n_threads, dtype=np.float32)
+        data = spill.medians(on_workers, threads=n_threads, dtype=np.float32)
     release()                           # (the tiles' work, before the cleaning's)
     data, n_out, n_fill = clean_and_fill(data, 0.5 * (geom.dx + geom.dy), in_place=True, threads=n_threads)
     release()

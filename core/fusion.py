@@ -33,9 +33,14 @@ ENTRY = np.dtype([("cell", "<u4"), ("z", "<f4")])
 #: Tile side in cells: about 100 MB of entries per tile at the overlaps a survey has.
 TILE = 512
 SPILL_PREFIX = ".fusion-"
-#: A tile's files in a spill: the client's own appends (``tile_000007.bin``) and the parts the cluster's
-#: tasks wrote (``tile_000007.000012.bin``: task 12's); a part being written has a hidden name.
+#: A tile's files in a spill (:func:`_tile_file`); a part being written has a hidden name.
 _TILE_FILE = re.compile(r"tile_(\d{6})(?:\.\d{6})?\.bin")
+
+
+def _tile_file(tile: int, part: int | None = None) -> str:
+    """The name of a tile's spill file: the client's own appends (``tile_000007.bin``), or the part cluster task
+    ``part`` wrote (``tile_000007.000012.bin``)."""
+    return f"tile_{tile:06d}.bin" if part is None else f"tile_{tile:06d}.{part:06d}.bin"
 
 
 def clean_spills(folder: str) -> None:
@@ -84,7 +89,7 @@ class CellSpill:
         shutil.rmtree(self.folder, ignore_errors=True)
 
     def path(self, tile: int) -> str:
-        return os.path.join(self.folder, f"tile_{tile:06d}.bin")
+        return os.path.join(self.folder, _tile_file(tile))
 
     def add(self, idx: NDArray[np.int64], z: NDArray[np.float32]) -> None:
         """Append one pair's cells (flat grid indices, any order) and heights to their tiles' files."""
@@ -172,7 +177,7 @@ class SpillPart:
     def __exit__(self, exc_type, *exc) -> None:
         if exc_type is None:
             for tile, path in self._open.items():
-                os.replace(path, os.path.join(self.folder, f"tile_{tile:06d}.{self.part:06d}.bin"))
+                os.replace(path, os.path.join(self.folder, _tile_file(tile, self.part)))
             return
         for path in self._open.values():
             with contextlib.suppress(OSError):
@@ -194,7 +199,7 @@ def _tile_runs(keys: NDArray[np.uint32], z: NDArray[np.float32], tile: int) -> I
         yield int(tiles[a]), memoryview(entries[a:b]).cast("B")
 
 
-def tile_medians(paths: Sequence[str] | str, tile: int,
+def tile_medians(paths: Sequence[str], tile: int,
                  dtype: type = np.float64) -> tuple[NDArray[np.uint32], NDArray[np.float64]]:
     """One tile's spilled entries (its files, :meth:`CellSpill.tile_files`) reduced to (cell inside the tile,
     median height in ``dtype``): a task (as :func:`sorted_medians`, the keys made in the array the files are
@@ -203,11 +208,11 @@ def tile_medians(paths: Sequence[str] | str, tile: int,
     return cells, med.astype(dtype, copy=False)
 
 
-def _file_keys(paths: Sequence[str] | str) -> NDArray[np.uint64]:
+def _file_keys(paths: Sequence[str]) -> NDArray[np.uint64]:
     """:func:`_height_keys` of spill files' entries, made in the array the files are read into (an entry is
     8 bytes: as a little-endian 64-bit number, the cell in its low half, the height's bits in its high
     half): half a tile's entries more at the peak, not twice them."""
-    key = _read_entries([paths] if isinstance(paths, str) else list(paths))
+    key = _read_entries(list(paths))
     z, cell = key_halves(key)                   # (views: the height's bits, the cell)
     cells = cell.copy()
     _height_order(z, out=cell)                  # the low half: the height's bits, made to sort

@@ -115,7 +115,7 @@ def test_spill_file_keys_equal_the_height_keys_of_its_entries(tmp_path):
         e["z"] = z
         path = os.path.join(tmp_path, f"t{k}.bin")
         e.tofile(path)
-        assert np.array_equal(_file_keys(path), _height_keys(e["cell"], e["z"]))
+        assert np.array_equal(_file_keys([path]), _height_keys(e["cell"], e["z"]))
 
 
 def test_medians_in_float32_are_the_float64_medians_rounded_once(tmp_path):
